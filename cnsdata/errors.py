@@ -1,0 +1,55 @@
+"""Errors a user can cause, and how the command line reports them.
+
+Anything the user can get wrong (a malformed recipe, a missing file, a broken mesh, a corrupt
+shard) raises :class:`UserError` with a message that names the file and the problem. The
+command-line entry points catch it, print that one line to stderr and exit non-zero; nothing
+else is printed, so a user never sees a traceback for their own mistake.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+from typing import Callable, TypeVar
+
+F = TypeVar("F", bound=Callable[..., int])
+
+EXIT_USER_ERROR = 2
+
+
+class UserError(Exception):
+    """A problem with the user's input; the message is shown as one line."""
+
+    def __init__(self, message: str, path: str | Path | None = None):
+        self.path = None if path is None else str(path)
+        full = f"{self.path}: {message}" if self.path is not None else message
+        super().__init__(full)
+
+
+class ConfigError(UserError):
+    """A recipe or manifest that does not fit its schema (unknown key, wrong type, range)."""
+
+
+class ShardError(UserError):
+    """A shard that cannot be read: truncated, corrupt, or of the wrong format."""
+
+
+def report_user_errors(prog: str) -> Callable[[F], F]:
+    """Decorate a CLI entry point: a :class:`UserError` becomes one line and exit 2."""
+
+    def wrap(fn: F) -> F:
+        @functools.wraps(fn)
+        def inner(*args, **kwargs):
+            try:
+                return fn(*args, **kwargs)
+            except UserError as exc:
+                print(f"{prog}: error: {exc}", file=sys.stderr)
+                return EXIT_USER_ERROR
+            except KeyboardInterrupt:
+                print(f"{prog}: interrupted", file=sys.stderr)
+                return 130
+
+        return inner  # type: ignore[return-value]
+
+    return wrap
