@@ -10,15 +10,17 @@ is d* (metres). Denormalisation (paper, section "Velocity Denormalization"):
    pose predicts under K_can. With M = K_real^-1 K_can mapping canonical to real normalised
    coordinates (M = diag(1/s, 1/s, 1) for a focal ratio s and centred principal points), the
    essential matrix becomes E_real = M^-T [t]x R M^-1 (the paper's S^T [t]x R S, S = M^-1). It
-   is decomposed by SVD, projected to the essential manifold, and the one of the four
-   (R, t) solutions with the most points in front of both cameras is kept;
+   is decomposed by SVD and the one of the four (R, t) solutions with the most points in front
+   of both cameras is kept. A focal change is not a rigid motion, so E_real is not exactly an
+   essential matrix and the result is an approximation (measured in the tests: it explains the
+   real correspondences several times better than the canonical pose does);
 3. the translation's norm, which E cannot fix, is chosen so that the median depth of the
    correspondences in the desired frame stays 1: the unit world is kept, then scaled by d*;
 4. PBVS again.
 
-The correspondences are synthetic: a 5 x 5 grid of canonical image points on the plane at depth
-1 in front of the desired camera, moved by the canonical pose. An alternative route solves PnP
-on those points (``method="pnp"``).
+The correspondences are synthetic: a 5 x 5 grid of canonical image points at depths 0.8, 1 and
+1.25 in front of the desired camera, moved by the canonical pose. An alternative route solves PnP
+on those points, back-projected at their depths (``method="pnp"``).
 
 Degenerate cases, which never produce NaN:
 - no translation (|t| < 1e-9 in the unit world): E vanishes and only the homography
@@ -46,19 +48,26 @@ def _nearest_rotation(A: np.ndarray) -> np.ndarray:
     return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
 
 
-def canonical_correspondences(T_des_cur: np.ndarray, n: int = 5) -> tuple[np.ndarray, np.ndarray]:
-    """Normalised coordinates [N, 2] of grid points in the current and desired canonical views.
+GRID_DEPTHS = (0.8, 1.0, 1.25)
+"""Depths of the synthetic grid layers in the unit world (the scene is around depth 1)."""
 
-    The points lie on the plane Z = 1 of the desired frame; those that fall behind the current
-    camera are dropped.
+
+def canonical_correspondences(T_des_cur: np.ndarray, n: int = 5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Normalised coordinates [N, 2] of grid points in the current and desired canonical views,
+    and their depths [N] in the desired frame.
+
+    The points form an n x n grid over the canonical view, repeated at the depths
+    :data:`GRID_DEPTHS` of the desired frame (several depths, so the rigid fit is not the
+    degenerate planar case); those that fall behind the current camera are dropped.
     """
     g = np.linspace(-GRID_EXTENT, GRID_EXTENT, n)
     gx, gy = np.meshgrid(g, g)
-    P_d = np.stack([gx.ravel(), gy.ravel(), np.ones(n * n)], axis=1)
+    layers = [np.stack([gx.ravel() * z, gy.ravel() * z, np.full(n * n, z)], axis=1) for z in GRID_DEPTHS]
+    P_d = np.concatenate(layers)
     T_cur_des = invert_pose(T_des_cur)
     P_c = P_d @ T_cur_des[:3, :3].T + T_cur_des[:3, 3]
     keep = P_c[:, 2] > 1e-6
-    return P_c[keep, :2] / P_c[keep, 2:], P_d[keep, :2]
+    return P_c[keep, :2] / P_c[keep, 2:], P_d[keep, :2] / P_d[keep, 2:], P_d[keep, 2]
 
 
 def _apply(M: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -104,10 +113,11 @@ def _pose_from_essential(E: np.ndarray, x_c: np.ndarray, x_d: np.ndarray) -> np.
     return make_pose(R, t * scale)
 
 
-def _pose_from_pnp(x_c: np.ndarray, x_d: np.ndarray) -> np.ndarray:
+def _pose_from_pnp(x_c: np.ndarray, x_d: np.ndarray, Z_d: np.ndarray) -> np.ndarray:
     import cv2
 
-    P_d = np.concatenate([x_d, np.ones((len(x_d), 1))], axis=1)  # depth 1: the unit world
+    # Back-project the desired points at their unit-world depths.
+    P_d = np.concatenate([x_d, np.ones((len(x_d), 1))], axis=1) * Z_d[:, None]
     ok, rvec, tvec = cv2.solvePnP(
         P_d.astype(np.float64), x_c.astype(np.float64), np.eye(3), None, flags=cv2.SOLVEPNP_ITERATIVE
     )
@@ -128,7 +138,7 @@ def adapt_pose_to_camera(
     t = T_des_cur[:3, 3]
     if np.linalg.norm(t) < TRANSLATION_EPS:
         return make_pose(_nearest_rotation(M @ T_des_cur[:3, :3] @ np.linalg.inv(M)), np.zeros(3))
-    x_c, x_d = canonical_correspondences(T_des_cur)
+    x_c, x_d, Z_d = canonical_correspondences(T_des_cur)
     if len(x_c) < 6:
         return T_des_cur.copy()
     x_c, x_d = _apply(M, x_c), _apply(M, x_d)
@@ -137,7 +147,7 @@ def adapt_pose_to_camera(
         E = Minv.T @ skew(t) @ T_des_cur[:3, :3] @ Minv
         return _pose_from_essential(E, x_c, x_d)
     if method == "pnp":
-        return _pose_from_pnp(x_c, x_d)
+        return _pose_from_pnp(x_c, x_d, Z_d)
     raise ValueError(f"unknown denormalisation method {method!r} (essential or pnp)")
 
 

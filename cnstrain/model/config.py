@@ -1,0 +1,136 @@
+"""The network's configuration: one frozen dataclass, read from the ``[model]`` table of a
+training recipe. Fields are plain (int, float, str, bool, tuple of str) so that TOML maps onto
+them directly; every field is validated in ``__post_init__`` and a bad value raises
+``ValueError`` naming the field.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+REPRESENTATIONS = ("P", "S", "M")
+LAYER_KINDS = ("self", "cross")
+PRETRAINED_KINDS = ("timm-vit-b16",)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    image_size: int = 128
+    """Side (pixels) of the square images the network sees; the policy resizes to it. A
+    multiple of ``patch``. The canonical camera of the labels is Intrinsics.canonical(image_size)."""
+
+    patch: int = 16
+    """Patch size (pixels) of the coarse features: H16 = H / patch. The paper and the
+    pretrained adapter use 16."""
+
+    width: int = 128
+    """Channel width C of the coarse features: of the small ViT, and of the matching
+    transformer (a pretrained backbone's 768-d features are projected to it)."""
+
+    depth: int = 4
+    """Number of transformer blocks of the small from-scratch ViT backbone."""
+
+    heads: int = 4
+    """Attention heads of the small ViT, the matcher and the controller; width / heads must
+    be a multiple of 4 (2-D axial RoPE rotates pairs along x and along y)."""
+
+    mlp_ratio: float = 4.0
+    """Hidden width of every transformer MLP, as a multiple of its input width."""
+
+    matching_layers: tuple[str, ...] = ("self", "cross", "self", "cross")
+    """Layer kinds of the matching transformer, in order ("self" or "cross"), as LoFTR."""
+
+    representation: str = "P"
+    """What the controller is conditioned on: "P" (splat on K x K anchors, the paper's
+    baseline), "S" (score matrix, last dimension resampled to K x K) or "M" (explicit matches)."""
+
+    anchors: int = 8
+    """K: the P and S representations have K x K channels whatever the image size. The
+    anchor spacing is 2 W16 / K patches, so K = W16 gives two patches per anchor."""
+
+    temperature: float = 1.0
+    """Softmax temperature of the score matrix: S = softmax(F_c F_d^T / (sqrt(C) temperature))."""
+
+    fine_width: int = 32
+    """Channels of the small stride-16 CNN whose fine features are fused with the
+    representation (per image; the two images' features are concatenated)."""
+
+    controller_width: int = 128
+    """Channel width of the fusion convolutions and the controller transformer."""
+
+    controller_depth: int = 2
+    """Number of RoPE self-attention blocks of the controller, before mean pooling."""
+
+    rope_theta: float = 100.0
+    """Base of the RoPE frequencies (positions are in patch units)."""
+
+    freeze_backbone: bool = False
+    """Freeze the small ViT (a pretrained backbone is always frozen)."""
+
+    pretrained_backbone: str = ""
+    """Path to a local checkpoint of a larger ViT used as the frozen coarse-feature backbone
+    instead of the small ViT; empty: none. Nothing is ever downloaded."""
+
+    pretrained_kind: str = "timm-vit-b16"
+    """Layout of ``pretrained_backbone``: "timm-vit-b16" (timm's ViT-B/16 state dict, from
+    .safetensors or .pth)."""
+
+    pretrained_depth: int = 12
+    """How many blocks of the pretrained ViT to run (its first ones); the checkpoint must have
+    at least this many."""
+
+    def __post_init__(self):
+        def positive_int(name):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+                raise ValueError(f"ModelConfig.{name} must be a positive integer, got {v!r}")
+
+        for name in ("image_size", "patch", "width", "depth", "heads", "anchors", "fine_width",
+                     "controller_width", "controller_depth", "pretrained_depth"):
+            positive_int(name)
+        for name in ("mlp_ratio", "temperature", "rope_theta"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+                raise ValueError(f"ModelConfig.{name} must be a positive number, got {v!r}")
+        if self.image_size % self.patch:
+            raise ValueError(
+                f"ModelConfig.image_size must be a multiple of patch ({self.patch}), got {self.image_size}"
+            )
+        for name, width in (("width", self.width), ("controller_width", self.controller_width)):
+            if width % self.heads or (width // self.heads) % 4:
+                raise ValueError(
+                    f"ModelConfig.{name} / heads must be a multiple of 4 for 2-D RoPE, got {width} / {self.heads}"
+                )
+        layers = self.matching_layers
+        if isinstance(layers, list):  # TOML arrays arrive as lists
+            object.__setattr__(self, "matching_layers", tuple(layers))
+            layers = self.matching_layers
+        if not isinstance(layers, tuple) or any(k not in LAYER_KINDS for k in layers):
+            raise ValueError(f"ModelConfig.matching_layers must be a list of 'self'/'cross', got {layers!r}")
+        if self.representation not in REPRESENTATIONS:
+            raise ValueError(f"ModelConfig.representation must be one of {REPRESENTATIONS}, got {self.representation!r}")
+        if not isinstance(self.freeze_backbone, bool):
+            raise ValueError(f"ModelConfig.freeze_backbone must be true or false, got {self.freeze_backbone!r}")
+        if not isinstance(self.pretrained_backbone, str):
+            raise ValueError(f"ModelConfig.pretrained_backbone must be a path string, got {self.pretrained_backbone!r}")
+        if self.pretrained_kind not in PRETRAINED_KINDS:
+            raise ValueError(f"ModelConfig.pretrained_kind must be one of {PRETRAINED_KINDS}, got {self.pretrained_kind!r}")
+        if self.pretrained_backbone and self.patch != 16:
+            raise ValueError(f"ModelConfig.patch must be 16 with a pretrained ViT-B/16, got {self.patch}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["matching_layers"] = list(self.matching_layers)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        """Build from a plain dict (TOML table or saved JSON); unknown keys are a ValueError."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown ModelConfig field(s): {', '.join(unknown)}")
+        d = dict(d)
+        if "matching_layers" in d and isinstance(d["matching_layers"], list):
+            d["matching_layers"] = tuple(d["matching_layers"])
+        return cls(**d)
