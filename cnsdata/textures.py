@@ -274,6 +274,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        os.chmod(tmp, 0o644)  # mkstemp makes the file private; caches and manifests are not
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
