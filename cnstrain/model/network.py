@@ -1,0 +1,115 @@
+"""CNSNet: the whole policy network, stage by stage (paper, Fig. 2; shapes in docs/model.md).
+
+    uint8 images -> normalise -> (1) coarse features (ViT) -> (2) matching transformer
+    -> (3) score matrix S + dual-softmax confidence -> (4) representation P | S | M
+    -> (5) fine CNN features, fused by convolutions -> (6) controller -> (log-norm, direction)
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from .backbone import RopeViT
+from .config import ModelConfig
+from .controller import Controller
+from .fine import FineCNN, Fusion
+from .matching import MatchingTransformer, score_matrix
+from .pretrained import PretrainedBackbone, TimmViTB16, load_timm_vit_b16
+from .representation import representation_channels, representation_M, representation_P, representation_S
+from .rope import patch_positions
+from .velocity import velocity
+
+
+class ServoOutput(NamedTuple):
+    log_norm: torch.Tensor
+    """[B] predicted log-norm l of the normalised velocity (fp32)."""
+    direction: torch.Tensor
+    """[B, 6] predicted direction [nu; omega], not unit length (fp32)."""
+    scores: torch.Tensor
+    """[B, N_c, N_d] score matrix S (rows sum to 1, fp32), patches row-major."""
+    confidence: torch.Tensor
+    """[B, N_c] dual-softmax confidence C^i (fp32), the gravity centres' weights."""
+    grid: tuple[int, int]
+    """(H16, W16) patch grid of both images."""
+
+    def velocity(self) -> torch.Tensor:
+        """[B, 6] normalised velocity sigma(l) dir / |dir|."""
+        return velocity(self.log_norm, self.direction)
+
+
+class CNSNet(nn.Module):
+    """The network. With ``load_pretrained=False`` a configured pretrained backbone is built
+    with empty weights (for :func:`cnstrain.model.load_model`, which fills them)."""
+
+    def __init__(self, config: ModelConfig, load_pretrained: bool = True):
+        super().__init__()
+        self.config = c = config
+        grid = c.image_size // c.patch
+        if c.pretrained_backbone:
+            vit = (load_timm_vit_b16(c.pretrained_backbone, c.pretrained_depth, grid) if load_pretrained
+                   else TimmViTB16(c.pretrained_depth, grid).requires_grad_(False))
+            self.backbone = PretrainedBackbone(vit, c.width)
+        else:
+            self.backbone = RopeViT(c.width, c.depth, c.heads, c.patch, c.mlp_ratio, c.rope_theta)
+            if c.freeze_backbone:
+                self.backbone.requires_grad_(False)
+        self.register_buffer("mean", torch.tensor(self.backbone.mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(self.backbone.std).view(1, 3, 1, 1), persistent=False)
+        self.matcher = MatchingTransformer(c.width, c.heads, c.matching_layers, c.mlp_ratio, c.rope_theta)
+        self.fine = FineCNN(c.fine_width)
+        self.fusion = Fusion(representation_channels(c.representation, c.anchors), c.fine_width, c.controller_width)
+        self.controller = Controller(c.controller_width, c.controller_depth, c.heads, c.mlp_ratio, c.rope_theta)
+
+    def normalise(self, img: torch.Tensor) -> torch.Tensor:
+        """uint8 RGB [B, 3, H, W] -> float [B, 3, H, W], (x / 255 - mean) / std."""
+        if img.dtype != torch.uint8:
+            raise TypeError(f"CNSNet takes uint8 RGB images, got {img.dtype}")
+        return (img.float() / 255.0 - self.mean) / self.std
+
+    def representation(self, S: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+        """S [B, N_c, N_d] -> [B, R, H16, W16] (R = K*K for P and S, 4 for M), fp32."""
+        kind = self.config.representation
+        if kind == "P":
+            return representation_P(S, grid, self.config.anchors)
+        if kind == "S":
+            return representation_S(S, grid, self.config.anchors)
+        return representation_M(S, grid, patch_positions(*grid, S.device))
+
+    @staticmethod
+    def patch_coordinates(grid: tuple[int, int], device=None) -> torch.Tensor:
+        """Patch centres (x, y) scaled to [-1, 1] over the image, [1, 2, H16, W16]."""
+        xy = patch_positions(*grid, device) / torch.tensor([grid[1] / 2.0, grid[0] / 2.0], device=device) - 1
+        return xy.T.reshape(1, 2, *grid)
+
+    def forward(self, current: torch.Tensor, desired: torch.Tensor) -> ServoOutput:
+        """current, desired: uint8 RGB [B, 3, H, W], H and W multiples of the patch."""
+        if current.shape != desired.shape or current.dim() != 4 or current.shape[1] != 3:
+            raise ValueError(f"expected two [B, 3, H, W] images of one shape, got {tuple(current.shape)} and {tuple(desired.shape)}")
+        B, _, H, W = current.shape
+        p = self.config.patch
+        if H % p or W % p:
+            raise ValueError(f"image size {H} x {W} is not a multiple of the patch {p}")
+        grid = (H // p, W // p)
+        x = self.normalise(torch.cat([current, desired], dim=0))  # [2B, 3, H, W]
+
+        # (1) coarse features, both images in one batch.
+        feats = self.backbone(x)  # [2B, N, C]
+        # (2) make them distinctive.
+        f_cur, f_des = self.matcher(feats[:B], feats[B:], grid)  # [B, N, C] each
+        # (3) probabilistic matching (fp32).
+        S, confidence = score_matrix(f_cur, f_des, self.config.temperature)  # [B, N, N], [B, N]
+        # (4) the conditioning representation (fp32).
+        rep = self.representation(S, grid)  # [B, R, H16, W16]
+        # (5) fine features and fusion.
+        fine = self.fine(x)  # [2B, Cf, H16, W16]
+        coords = self.patch_coordinates(grid, x.device).expand(B, -1, -1, -1)  # [B, 2, H16, W16]
+        fused = self.fusion(rep, fine[:B], fine[B:], coords)  # [B, C', H16, W16]
+        # (6) the controller.
+        log_norm, direction = self.controller(fused)
+        return ServoOutput(log_norm, direction, S, confidence, grid)
+
+    def trainable_parameters(self):
+        return [p for p in self.parameters() if p.requires_grad]
