@@ -146,7 +146,8 @@ def representation_S(S: torch.Tensor, grid: tuple[int, int], K: int) -> torch.Te
     H, W = grid
     B = S.shape[0]
     with torch.autocast(device_type=S.device.type, enabled=False):
-        s = F.interpolate(S.float().reshape(B * H * W, 1, H, W), size=(K, K), mode="bilinear", align_corners=False)
+        S = S if S.dtype in (torch.float32, torch.float64) else S.float()
+        s = F.interpolate(S.reshape(B * H * W, 1, H, W), size=(K, K), mode="bilinear", align_corners=False)
         return s.reshape(B, H, W, K * K).permute(0, 3, 1, 2) * (H * W)
 
 

@@ -1,0 +1,125 @@
+"""The neural policy behind :class:`cnsdata.policy.Policy`: images, K, d* -> camera velocity.
+
+One step (paper, sections "Velocity Denormalization" and "Safe Velocity Control"):
+
+1. resize both images to the network's square ``image_size`` (cv2.INTER_AREA);
+2. run the network; decode the normalised velocity v~ = sigma(l) dir / |dir|;
+3. denormalise: v_real = denormalize_velocity(v~, K_real, d*, K_can = canonical(image_size));
+4. gravity centres X_g^c, X_g^d in patch units from S and the dual-softmax confidence; while
+   |X_g^c - X_g^d| > 0.1 sqrt(N16) use the hybrid (2.5-D) law on the pose recovered from
+   v_real, with the centres in the real camera's normalised coordinates; otherwise v_real.
+
+The returned velocity is for gain 1 (the loop applies its own gain).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from cnsdata.geometry import (
+    Intrinsics,
+    denormalize_velocity,
+    gravity_centres,
+    hybrid_velocity,
+    inverse_pbvs,
+    use_hybrid,
+)
+from cnsdata.policy import Observation
+
+from .model import CNSNet, load_model
+from .model.rope import patch_positions
+
+
+@dataclass
+class StepInfo:
+    """What the last :meth:`NeuralPolicy.act` computed (for logs and tests)."""
+
+    v_norm: np.ndarray
+    """(6,) normalised velocity from the network."""
+    v_real: np.ndarray
+    """(6,) denormalised PBVS velocity."""
+    xg_cur: np.ndarray
+    """(2,) gravity centre of the current image, patch units at the network's resolution."""
+    xg_des: np.ndarray
+    """(2,) gravity centre of the matched desired points, patch units."""
+    hybrid: bool
+    """Whether the hybrid law produced the returned velocity."""
+    velocity: np.ndarray
+    """(6,) the returned velocity."""
+
+
+class NeuralPolicy:
+    """A trained :class:`CNSNet` acting through the Policy interface.
+
+    ``hybrid``: use the hybrid/PBVS switch (False: always PBVS, the paper's Table I row 7);
+    ``focal_aware``: denormalise for the real focal length (False: scene scale only, rows 5-6);
+    ``amp``: run the network under bf16 autocast.
+    """
+
+    def __init__(self, model: CNSNet, hybrid: bool = True, focal_aware: bool = True,
+                 device: str | torch.device = "cpu", amp: bool = False, name: str = "cnsv2"):
+        self.model = model.to(device).eval()
+        self.device = torch.device(device)
+        self.hybrid, self.focal_aware, self.amp, self.name = hybrid, focal_aware, amp, name
+        self.size = model.config.image_size
+        self.patch = model.config.patch
+        self.last: StepInfo | None = None
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, **kwargs) -> "NeuralPolicy":
+        """A policy from a model saved by :func:`cnstrain.model.save_model` (UserError if the
+        file is missing or does not fit)."""
+        return cls(load_model(path, kwargs.get("device", "cpu")), **kwargs)
+
+    def _tensor(self, rgb: np.ndarray) -> torch.Tensor:
+        if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise ValueError(f"expected a uint8 RGB image [H, W, 3], got {rgb.dtype} {rgb.shape}")
+        if rgb.shape[:2] != (self.size, self.size):
+            rgb = cv2.resize(rgb, (self.size, self.size), interpolation=cv2.INTER_AREA)
+        return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None].to(self.device)
+
+    def reset(self, obs: Observation) -> None:
+        """Nothing is cached across steps (the desired image is resized again each step: it is
+        cheap next to the network), so one policy object serves any sequence of episodes."""
+        self.last = None
+
+    def _autocast(self):
+        if self.amp:
+            return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def act(self, obs: Observation) -> np.ndarray:
+        cur, des = self._tensor(obs.current_rgb), self._tensor(obs.desired_rgb)
+        with torch.inference_mode(), self._autocast():
+            out = self.model(cur, des)
+        v_norm = out.velocity()[0].double().cpu().numpy()
+        K_can = Intrinsics.canonical(self.size)
+        v_real = denormalize_velocity(v_norm, obs.K, obs.d_star, K_canonical=K_can, focal_aware=self.focal_aware)
+
+        S = out.scores[0].double().cpu().numpy()
+        conf = out.confidence[0].double().cpu().numpy()
+        xy = patch_positions(*out.grid).double().numpy()  # [N, 2] patch centres, patch units
+        xg_c, xg_d = gravity_centres(S, conf, xy, xy)
+        n16 = out.grid[0] * out.grid[1]
+        hybrid = self.hybrid and use_hybrid(xg_c, xg_d, n16)
+        if hybrid:
+            T_des_cur = inverse_pbvs(v_real)
+            xn_c, xn_d = self.patch_to_normalized(np.stack([xg_c, xg_d]), obs.K)
+            v = hybrid_velocity(T_des_cur, xn_c, xn_d, Z_des=obs.d_star)
+        else:
+            v = v_real
+        self.last = StepInfo(v_norm, v_real, xg_c, xg_d, hybrid, v)
+        return v
+
+    def patch_to_normalized(self, xy_patches: np.ndarray, K_real: Intrinsics) -> np.ndarray:
+        """Patch-unit points [N, 2] at the network's resolution -> normalised coordinates [N, 2]
+        of the real camera (patch -> model pixels -> real pixels -> K_real^-1)."""
+        px = np.asarray(xy_patches, dtype=np.float64) * self.patch  # model pixels (corner origin)
+        px = px * np.array([K_real.width / self.size, K_real.height / self.size])
+        return K_real.normalized(px)
