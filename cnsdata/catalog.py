@@ -447,6 +447,20 @@ def _load_cached(manifest: str) -> Catalog:
     return Catalog(str(data.get("name", path.stem)), root_path, entries, path)
 
 
+def catalog_ref(name_or_catalog, cat: Catalog) -> str:
+    """The string to store in a scene spec so that :func:`load_catalog` finds ``cat`` again:
+    its name when the name finds it, else its manifest's absolute path."""
+    if isinstance(name_or_catalog, str):
+        p = Path(name_or_catalog)
+        return str(p.resolve()) if (p.suffix == ".json" or p.is_file()) else name_or_catalog
+    try:
+        if cat.manifest_path is not None and _find_manifest(cat.name).resolve() == cat.manifest_path.resolve():
+            return cat.name
+    except UserError:
+        pass
+    return str(cat.manifest_path) if cat.manifest_path is not None else cat.name
+
+
 def load_catalog(name_or_path: str | Path) -> Catalog:
     """A catalog by name (``"pybullet_data"``, or NAME.json in :func:`catalog_dirs`) or by
     manifest path. Loaded once per process."""

@@ -1,0 +1,100 @@
+"""``cnsdata preview``: a contact sheet of rendered pose pairs, to look at a recipe's world.
+
+Each pair shows the current image beside the desired one, with the pose error (translation,
+rotation) and the scene's objects written under it. Modes: ``default``, ``textureless``
+(flat colours) and ``illumination`` (a different light in the current image).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from .geometry import Intrinsics, pose_errors
+
+MODES = ("default", "textureless", "illumination")
+
+
+def mode_config(mode: str, base=None):
+    """The scene config of a preview mode, derived from ``base`` (default config)."""
+    from .scene import SceneConfig
+
+    base = SceneConfig() if base is None else base
+    if mode == "default":
+        return base
+    if mode == "textureless":
+        return dataclasses.replace(base, textureless=True)
+    if mode == "illumination":
+        return dataclasses.replace(base, illumination_change=True)
+    raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+
+
+def render_pairs(n_pairs: int, seed: int, size: int, scene_cfg=None, pose_cfg=None, split: str = "train",
+                 scene_scale: float = 1.0, engine: str = "tiny", catalog=None):
+    """Render ``n_pairs`` pairs, one scene each, from generators derived from ``seed``.
+
+    Returns a list of dicts with keys scene, T_world_des, T_world_cur, des, cur
+    (RenderOutput), rejections, times (seconds: assemble, sample, render)."""
+    from .render import Renderer
+    from .sampling import PoseConfig, sample_visible_pair
+    from .scene import SceneConfig, assemble_scene
+
+    scene_cfg = SceneConfig() if scene_cfg is None else scene_cfg
+    pose_cfg = PoseConfig() if pose_cfg is None else pose_cfg
+    catalog = scene_cfg.catalog if catalog is None else catalog
+    K = Intrinsics.canonical(size)
+    out = []
+    with Renderer(size, size, engine) as renderer:
+        for i in range(n_pairs):
+            scene_rng, pose_rng = (np.random.default_rng(s) for s in np.random.SeedSequence([seed, i]).spawn(2))
+            t0 = time.perf_counter()
+            spec = assemble_scene(scene_rng, catalog, scene_cfg, scene_scale, split, f"preview-{seed}-{i}")
+            t1 = time.perf_counter()
+            renderer.load_scene(spec)
+            T_des, T_cur, (des, cur), rej = sample_visible_pair(renderer, spec, pose_rng, pose_cfg, K)
+            t2 = time.perf_counter()
+            out.append({"scene": spec, "T_world_des": T_des, "T_world_cur": T_cur, "des": des, "cur": cur,
+                        "rejections": rej, "times": {"assemble": t1 - t0, "sample_and_render": t2 - t1}})
+    return out
+
+
+def pair_caption(item) -> str:
+    """Pose error and contents of one rendered pair, two lines."""
+    dt, dr = pose_errors(item["T_world_des"], item["T_world_cur"])
+    spec = item["scene"]
+    names = ", ".join(o.mesh_id.replace("random_", "r") for o in spec.objects)
+    light = " light changes" if spec.light_current is not None else ""
+    return (f"|dt| {dt * 100:.1f} cm  |dR| {dr:.1f} deg  redraws {item['rejections']['tries'] - 1}{light}\n"
+            f"{len(spec.objects)} obj: {names}"[:90])
+
+
+def configure_parser(parser) -> None:
+    parser.add_argument("--out", required=True, help="PNG file to write")
+    parser.add_argument("--mode", choices=MODES, default="default", help="scene randomisation mode")
+    parser.add_argument("--pairs", type=int, default=8, help="number of pairs (one scene each)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--size", type=int, default=224, help="image side in pixels (canonical camera)")
+    parser.add_argument("--split", choices=("train", "val", "test"), default="train")
+    parser.add_argument("--catalog", default=None, help="catalog name or manifest (default: pybullet_data)")
+    parser.add_argument("--engine", choices=("tiny", "egl"), default="tiny")
+    parser.add_argument("--columns", type=int, default=2)
+
+
+def run(args) -> int:
+    from .contact_sheet import contact_sheet
+    from .errors import UserError
+
+    if args.pairs < 1 or args.size < 16:
+        raise UserError("--pairs must be >= 1 and --size >= 16")
+    cfg = mode_config(args.mode)
+    if args.catalog:
+        cfg = dataclasses.replace(cfg, catalog=args.catalog)
+    items = render_pairs(args.pairs, args.seed, args.size, cfg, split=args.split, engine=args.engine)
+    title = (f"cnsdata preview: mode {args.mode}, catalog {cfg.catalog}, split {args.split}, seed {args.seed}, "
+             f"{args.size}px, {items and 'pybullet-' + ('egl' if args.engine == 'egl' else 'tinyrenderer')}")
+    contact_sheet([(it["cur"].rgb, it["des"].rgb, pair_caption(it)) for it in items], args.out,
+                  columns=args.columns, labels=("current", "desired"), title=title)
+    print(f"{args.out}: {len(items)} pairs")
+    return 0

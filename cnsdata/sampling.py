@@ -1,0 +1,160 @@
+"""Desired / current camera pose pairs in the upper hemisphere, and the visibility constraint.
+
+Each pose is drawn as in the predecessor's public protocol: radius uniform, elevation uniform
+in its sine (so positions are uniform on the spherical zone), azimuth uniform in [-pi, pi)
+and independent for the two poses, looking at the scene centre
+(:func:`cnsdata.geometry.hemisphere_pose`), then perturbed in the camera frame by
+``Rz(rz) @ Ry(ry) @ Rx(rx)`` (right-multiplied; angles uniform in their ranges). Radii are
+metres at d* = 1 and are multiplied by the scene scale.
+
+:func:`sample_visible_pair` redraws until the scene centre projects inside both images, in
+front of both cameras, each image shows at least a fraction of object pixels (segmentation)
+and neither image is blank.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .errors import UserError
+from .geometry import Intrinsics, hemisphere_pose, invert_pose
+from .scene import _check_range
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """How pose pairs are drawn (recipe section ``[poses]``); defaults are the predecessor's
+    benchmark protocol. Radii in metres at d* = 1, angles in degrees."""
+
+    desired_radius: tuple[float, float] = (0.5, 0.9)
+    """Distance of the desired camera from the scene centre."""
+    desired_elevation_deg: tuple[float, float] = (70.0, 90.0)
+    """Elevation of the desired camera above the ground plane (uniform in its sine)."""
+    desired_rz_deg: tuple[float, float] = (-15.0, 15.0)
+    """In-plane rotation (about the optical axis) added to the desired camera."""
+    desired_ry_deg: tuple[float, float] = (-5.0, 5.0)
+    """Rotation about the camera's y axis added to the desired camera."""
+    desired_rx_deg: tuple[float, float] = (-5.0, 5.0)
+    """Rotation about the camera's x axis added to the desired camera."""
+    current_radius: tuple[float, float] = (0.5, 0.9)
+    """Distance of the current camera from the scene centre."""
+    current_elevation_deg: tuple[float, float] = (30.0, 90.0)
+    """Elevation of the current camera (uniform in its sine)."""
+    current_rz_deg: tuple[float, float] = (-60.0, 60.0)
+    """In-plane rotation of the current camera; up to (-180, 180)."""
+    current_ry_deg: tuple[float, float] = (-10.0, 10.0)
+    """Rotation about the current camera's y axis."""
+    current_rx_deg: tuple[float, float] = (-10.0, 10.0)
+    """Rotation about the current camera's x axis."""
+    min_object_fraction: float = 0.02
+    """Least fraction of object pixels (segmentation) in each image of a pair."""
+    max_tries: int = 50
+    """Draws per pair before giving up with an error."""
+
+    def __post_init__(self):
+        for side in ("desired", "current"):
+            _check_range(f"{side}_radius", getattr(self, f"{side}_radius"), 1e-6, 1e6)
+            _check_range(f"{side}_elevation_deg", getattr(self, f"{side}_elevation_deg"), 0.0, 90.0)
+            _check_range(f"{side}_rz_deg", getattr(self, f"{side}_rz_deg"), -180.0, 180.0)
+            # |ry| < 90 keeps the Z-Y-X angles of a perturbation unique.
+            _check_range(f"{side}_ry_deg", getattr(self, f"{side}_ry_deg"), -89.0, 89.0)
+            _check_range(f"{side}_rx_deg", getattr(self, f"{side}_rx_deg"), -180.0, 180.0)
+        if not (0.0 <= self.min_object_fraction < 1.0):
+            raise ValueError(f"min_object_fraction must be in [0, 1), got {self.min_object_fraction}")
+        if not (1 <= self.max_tries <= 100000):
+            raise ValueError(f"max_tries must be in [1, 100000], got {self.max_tries}")
+
+
+def _uniform(rng: np.random.Generator, r: tuple[float, float]) -> float:
+    return float(rng.uniform(r[0], r[1])) if r[1] > r[0] else float(r[0])
+
+
+def sample_camera_pose(rng: np.random.Generator, radius: tuple[float, float], elevation_deg: tuple[float, float],
+                       rz_deg: tuple[float, float], ry_deg: tuple[float, float], rx_deg: tuple[float, float],
+                       center: np.ndarray, scene_scale: float = 1.0) -> np.ndarray:
+    """One ``T_world_cam`` (OpenCV frame): hemisphere pose at (radius * d*, elevation,
+    azimuth) looking at ``center``, times ``Rz(rz) Ry(ry) Rx(rx)`` in the camera frame."""
+    r = _uniform(rng, radius) * scene_scale
+    s_lo, s_hi = math.sin(math.radians(elevation_deg[0])), math.sin(math.radians(elevation_deg[1]))
+    elevation = math.asin(min(1.0, _uniform(rng, (s_lo, s_hi))))
+    azimuth = float(rng.uniform(-math.pi, math.pi))
+    T = hemisphere_pose(r, elevation, azimuth, np.asarray(center, dtype=np.float64))
+    angles = [_uniform(rng, rz_deg), _uniform(rng, ry_deg), _uniform(rng, rx_deg)]
+    T[:3, :3] = T[:3, :3] @ Rotation.from_euler("ZYX", angles, degrees=True).as_matrix()
+    return T
+
+
+def hemisphere_pose_pair(rng: np.random.Generator, cfg: PoseConfig, center, scene_scale: float = 1.0
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """(T_world_des, T_world_cur): one desired and one current camera pose, drawn in that
+    order from ``rng`` (see the module docstring)."""
+    center = np.asarray(center, dtype=np.float64)
+    T_des = sample_camera_pose(rng, cfg.desired_radius, cfg.desired_elevation_deg, cfg.desired_rz_deg,
+                               cfg.desired_ry_deg, cfg.desired_rx_deg, center, scene_scale)
+    T_cur = sample_camera_pose(rng, cfg.current_radius, cfg.current_elevation_deg, cfg.current_rz_deg,
+                               cfg.current_ry_deg, cfg.current_rx_deg, center, scene_scale)
+    return T_des, T_cur
+
+
+def center_in_view(T_world_cam: np.ndarray, K: Intrinsics, center) -> bool:
+    """Whether ``center`` is in front of the camera and projects inside the image."""
+    p = invert_pose(T_world_cam) @ np.append(np.asarray(center, dtype=np.float64), 1.0)
+    if p[2] <= 0:
+        return False
+    u, v = K.project(p[None, :3])[0]
+    return bool(0.0 <= u < K.width and 0.0 <= v < K.height)
+
+
+def is_blank(rgb: np.ndarray, min_std: float = 2.0) -> bool:
+    """An image with (nearly) no contrast: every channel's standard deviation below
+    ``min_std`` grey levels."""
+    return bool(np.asarray(rgb, dtype=np.float32).reshape(-1, 3).std(0).max() < min_std)
+
+
+class VisibilityError(UserError):
+    """No pose pair passed the visibility constraint within ``max_tries``."""
+
+
+def sample_visible_pair(renderer, spec, rng: np.random.Generator, cfg: PoseConfig, K: Intrinsics,
+                        depth: bool = False, segmentation: bool = False):
+    """Draw pose pairs until one passes the visibility constraint, and render it.
+
+    ``renderer`` must have ``spec`` loaded (``renderer.load_scene(spec)``); the desired image
+    uses ``spec.light_for("desired")``, the current image ``spec.light_for("current")``.
+    Returns ``(T_world_des, T_world_cur, (render_des, render_cur), rejections)``: the renders
+    are :class:`~cnsdata.render.RenderOutput` (depth / seg only as requested) and
+    ``rejections`` counts the redraws by reason (``center_out_of_view``, ``few_object_pixels``,
+    ``blank_image``) plus ``tries``. Raises :class:`VisibilityError` after ``cfg.max_tries``.
+    """
+    if renderer.spec is not spec:
+        raise ValueError("the renderer holds another scene: call renderer.load_scene(spec) first")
+    rejections = {"center_out_of_view": 0, "few_object_pixels": 0, "blank_image": 0, "tries": 0}
+    for _ in range(cfg.max_tries):
+        rejections["tries"] += 1
+        T_des, T_cur = hemisphere_pose_pair(rng, cfg, spec.center, spec.scene_scale)
+        if not (center_in_view(T_des, K, spec.center) and center_in_view(T_cur, K, spec.center)):
+            rejections["center_out_of_view"] += 1
+            continue
+        renders, ok = [], True
+        for T, which in ((T_des, "desired"), (T_cur, "current")):
+            out = renderer.render(T, K, spec.light_for(which), depth=depth, segmentation=True)
+            if is_blank(out.rgb) or not np.any(out.seg >= 0):
+                rejections["blank_image"] += 1
+                ok = False
+                break
+            fraction = float(np.mean(out.seg >= 1))
+            if fraction == 0.0 or fraction < cfg.min_object_fraction:  # all background counts too
+                rejections["few_object_pixels"] += 1
+                ok = False
+                break
+            if not segmentation:
+                out.seg = None
+            renders.append(out)
+        if ok:
+            return T_des, T_cur, (renders[0], renders[1]), rejections
+    raise VisibilityError(f"scene {spec.scene_id}: no pose pair passed the visibility constraint in "
+                          f"{cfg.max_tries} tries ({rejections})")
