@@ -250,7 +250,9 @@ def inspect_mesh(path: Path, max_faces: int = MAX_FACES) -> tuple[dict | None, s
     if size > MAX_BYTES:
         return None, f"too large: {size / 2**30:.1f} GiB file"
     try:
-        mesh = trimesh.load(str(path), force="mesh")
+        # process=False: keep the file's data as it is, so that NaNs and degenerate faces are
+        # reported rather than silently dropped.
+        mesh = trimesh.load(str(path), force="mesh", process=False)
     except Exception as exc:  # trimesh raises many types on bad input
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         return None, f"unreadable: {msg[:120]}"
@@ -277,7 +279,8 @@ def inspect_mesh(path: Path, max_faces: int = MAX_FACES) -> tuple[dict | None, s
         "vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces)),
         "bounds": [[float(x) for x in bounds[0]], [float(x) for x in bounds[1]]],
         "center": [float(x) for x in center], "radius": radius,
-        "watertight": bool(mesh.is_watertight), "textured": textured,
+        # Watertightness of the merged geometry: UV seams split vertices in the raw file.
+        "watertight": bool(trimesh.Trimesh(v, mesh.faces, process=True).is_watertight), "textured": textured,
     }
     return stats, None
 
