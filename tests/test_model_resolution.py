@@ -1,37 +1,38 @@
-"""Resolution agnostic: the same scene at two image sizes gives P with the same K x K channels
-and (N16-scaled) the same values at corresponding interior patches.
+"""Resolution agnostic: P has K x K channels at every image size, and (N16-scaled) the same
+values for the same matching at two sizes.
 
-The scene is a match field in image-fraction units (a translation by 1/8 of the width and
--1/16 of the height, and a soft bump a tenth of the image wide), sampled on an 8 x 8 and a
-16 x 16 patch grid. Patch (h, w) of the coarse grid covers the 2 x 2 block (2h.., 2w..) of the
-fine one, whose mean is compared. Without the N16 scale the values differ by about 4x.
+The exact case: the desired image equals the current one, so S is the identity (each patch
+matches itself, the particle at displacement 0). At the centre patch every anchor window that
+a particle reaches is fully in view, the kernel sums are g_x and g_y, and the scaled P is
+K^2 kappa(a_x / g_x) kappa(a_y / g_y) / 4 whatever the grid. The raw splat shrinks as 1 / N16.
 """
 
+import pytest
 import torch
-import torch.nn.functional as F
 
-from cnstrain.model.representation import representation_P, splat_to_anchors
-
-
-def scene_scores(n):
-    ys, xs = torch.meshgrid(torch.arange(n, dtype=torch.float64), torch.arange(n, dtype=torch.float64), indexing="ij")
-    xc, yc = (xs.flatten() + 0.5) / n, (ys.flatten() + 0.5) / n  # image fractions
-    mx, my = xc + 1 / 8, yc - 1 / 16
-    d2 = (xc[None] - mx[:, None]) ** 2 + (yc[None] - my[:, None]) ** 2
-    return torch.softmax(-d2 / (2 * 0.1**2), dim=-1)[None]
+from cnstrain.model.representation import bspline2, representation_P, splat_to_anchors
 
 
-def test_same_channels_and_values_at_two_sizes():
+@pytest.mark.parametrize("grid", [(8, 8), (16, 16), (6, 10), (32, 32)])
+def test_channel_count_does_not_depend_on_size(grid):
+    N = grid[0] * grid[1]
+    S = torch.softmax(torch.randn(1, N, N, generator=torch.Generator().manual_seed(0)), -1)
+    assert representation_P(S, grid, 8).shape == (1, 64, *grid)
+
+
+def test_identity_matching_gives_the_same_P_at_two_sizes():
     K = 8
-    coarse = representation_P(scene_scores(8), (8, 8), K)
-    fine = representation_P(scene_scores(16), (16, 16), K)
-    assert coarse.shape == (1, K * K, 8, 8) and fine.shape == (1, K * K, 16, 16)
-    fine_on_coarse = F.avg_pool2d(fine, 2)
-    # Patches whose match and its bump stay away from the borders (the match moves right by 1/8).
-    inner = (slice(None), slice(None), slice(2, 7), slice(1, 5))
-    scale = coarse[inner].abs().max()
-    assert (coarse[inner] - fine_on_coarse[inner]).abs().max() < 0.01 * scale
-    # The scale is what makes the values comparable: the raw splat shrinks as 1 / N16.
-    raw_c = splat_to_anchors(scene_scores(8), (8, 8), K)[inner]
-    raw_f = F.avg_pool2d(splat_to_anchors(scene_scores(16), (16, 16), K), 2)[inner]
-    assert 3.5 < float(raw_c.sum() / raw_f.sum()) < 4.5
+    P = {}
+    raw = {}
+    for n in (8, 16, 32):
+        S = torch.eye(n * n, dtype=torch.float64)[None]
+        P[n] = representation_P(S, (n, n), K)[0, :, n // 2, n // 2]
+        raw[n] = splat_to_anchors(S, (n, n), K)[0, :, n // 2, n // 2]
+    torch.testing.assert_close(P[16], P[8], rtol=0, atol=1e-9)
+    torch.testing.assert_close(P[32], P[8], rtol=0, atol=1e-9)
+    # The closed form: anchors at (j + 0.5 - K/2) g; displacement 0.
+    u = torch.arange(K, dtype=torch.float64) + 0.5 - K / 2
+    expected = (K**2 / 4) * (bspline2(u)[:, None] * bspline2(u)[None, :]).flatten()
+    torch.testing.assert_close(P[8], expected, rtol=0, atol=1e-9)
+    assert expected.count_nonzero() == 4
+    torch.testing.assert_close(raw[8], 4 * raw[16], rtol=0, atol=1e-9)

@@ -1,0 +1,100 @@
+"""NeuralPolicy end to end on random images: a finite velocity through the Policy interface,
+and each branch of the hybrid/PBVS switch reproduced from its documented steps."""
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import cnstrain.policy as policy_module
+from cnsdata.errors import UserError
+from cnsdata.geometry import Intrinsics, denormalize_velocity, hybrid_velocity, inverse_pbvs
+from cnsdata.policy import Observation, Policy
+from cnstrain.model import CNSNet, ModelConfig, save_model
+from cnstrain.policy import NeuralPolicy
+
+TINY = dict(image_size=64, width=32, depth=1, heads=2, matching_layers=("self", "cross"), anchors=4,
+            fine_width=8, controller_width=32, controller_depth=1)
+K_REAL = Intrinsics(300.0, 300.0, 160.0, 120.0, 320, 240)
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return CNSNet(ModelConfig(**TINY)).eval()
+
+
+def observation(seed=0, d_star=0.8):
+    rng = np.random.default_rng(seed)
+    img = lambda: rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)  # noqa: E731
+    return Observation(img(), img(), K_REAL, d_star)
+
+
+def network_velocity(model, obs):
+    t = lambda im: torch.from_numpy(cv2.resize(im, (64, 64), interpolation=cv2.INTER_AREA)).permute(2, 0, 1)[None]  # noqa: E731
+    with torch.no_grad():
+        return model(t(obs.current_rgb), t(obs.desired_rgb)).velocity()[0].double().numpy()
+
+
+def test_acts_through_the_policy_interface(model):
+    pol = NeuralPolicy(model)
+    assert isinstance(pol, Policy)
+    obs = observation()
+    pol.reset(obs)
+    v = pol.act(obs)
+    assert v.shape == (6,) and np.all(np.isfinite(v))
+    np.testing.assert_allclose(pol.last.v_norm, network_velocity(model, obs), rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("switch", [True, False])
+def test_hybrid_switch_branches(model, monkeypatch, switch):
+    monkeypatch.setattr(policy_module, "use_hybrid", lambda *a: switch)
+    pol = NeuralPolicy(model, focal_aware=True)
+    obs = observation(seed=3)
+    v = pol.act(obs)
+    v_real = denormalize_velocity(pol.last.v_norm, K_REAL, obs.d_star, K_canonical=Intrinsics.canonical(64))
+    np.testing.assert_allclose(pol.last.v_real, v_real, atol=1e-12)
+    assert pol.last.hybrid is switch
+    if switch:
+        # gravity centres: patch units at 64 px -> model pixels (x16) -> real pixels -> K^-1
+        px = np.stack([pol.last.xg_cur, pol.last.xg_des]) * 16 * np.array([320 / 64, 240 / 64])
+        xn = K_REAL.normalized(px)
+        expected = hybrid_velocity(inverse_pbvs(v_real), xn[0], xn[1], Z_des=obs.d_star)
+        assert not np.allclose(expected, v_real)
+    else:
+        expected = v_real
+    np.testing.assert_allclose(v, expected, atol=1e-12)
+
+
+def test_pbvs_only_and_focal_unaware(model):
+    obs = observation(seed=4)
+    pol = NeuralPolicy(model, hybrid=False, focal_aware=False)
+    v = pol.act(obs)
+    assert not pol.last.hybrid
+    expected = denormalize_velocity(pol.last.v_norm, K_REAL, obs.d_star, K_canonical=Intrinsics.canonical(64),
+                                    focal_aware=False)
+    np.testing.assert_allclose(v, expected, atol=1e-12)
+
+
+def test_gravity_centres_use_the_confidence_weights(model):
+    pol = NeuralPolicy(model)
+    obs = observation(seed=5)
+    pol.act(obs)
+    xy = np.array([[x + 0.5, y + 0.5] for y in range(4) for x in range(4)])
+    assert np.all((pol.last.xg_cur > xy.min(0)) & (pol.last.xg_cur < xy.max(0)))
+    # The image centre (2, 2 patches) is the principal point of this K: normalised (0, 0).
+    np.testing.assert_allclose(pol.patch_to_normalized(np.array([[2.0, 2.0]]), K_REAL), [[0.0, 0.0]], atol=1e-12)
+
+
+def test_bf16_autocast_policy(model):
+    v = NeuralPolicy(model, amp=True).act(observation(seed=6))
+    assert v.shape == (6,) and np.all(np.isfinite(v))
+
+
+def test_from_checkpoint(model, tmp_path):
+    path = save_model(model, tmp_path / "model.safetensors")
+    pol = NeuralPolicy.from_checkpoint(path, hybrid=False)
+    obs = observation(seed=7)
+    np.testing.assert_allclose(pol.act(obs), NeuralPolicy(model, hybrid=False).act(obs), atol=1e-12)
+    with pytest.raises(UserError, match="no such model file"):
+        NeuralPolicy.from_checkpoint(tmp_path / "missing.safetensors")
