@@ -116,7 +116,12 @@ def is_blank(rgb: np.ndarray, min_std: float = 2.0) -> bool:
 
 
 class VisibilityError(UserError):
-    """No pose pair passed the visibility constraint within ``max_tries``."""
+    """No pose pair passed the visibility constraint within ``max_tries``; ``rejections``
+    holds the counts by reason."""
+
+    def __init__(self, message: str, rejections: dict):
+        super().__init__(message)
+        self.rejections = dict(rejections)
 
 
 def sample_visible_pair(renderer, spec, rng: np.random.Generator, cfg: PoseConfig, K: Intrinsics,
@@ -157,4 +162,4 @@ def sample_visible_pair(renderer, spec, rng: np.random.Generator, cfg: PoseConfi
         if ok:
             return T_des, T_cur, (renders[0], renders[1]), rejections
     raise VisibilityError(f"scene {spec.scene_id}: no pose pair passed the visibility constraint in "
-                          f"{cfg.max_tries} tries ({rejections})")
+                          f"{cfg.max_tries} tries ({rejections})", rejections)

@@ -1,0 +1,138 @@
+"""Rendering: exact pinhole projection, metric depth, segmentation labels, determinism."""
+
+import dataclasses
+
+import numpy as np
+import pybullet as p
+import pytest
+
+from cnsdata.geometry import Intrinsics, look_at
+from cnsdata.render import Renderer, depth_from_buffer, projection_matrix
+from cnsdata.scene import GroundSpec, LightSpec, SceneConfig, SceneSpec, assemble_scene
+
+LIGHT = LightSpec((0.3, 0.2, 0.9), (1.0, 1.0, 1.0), 2.0, 0.6, 0.6, 0.2, False)
+
+
+@pytest.fixture(autouse=True)
+def _private_cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("CNSDATA_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
+
+
+def _empty_spec(ground_size=1e-4):
+    return SceneSpec("empty", "train", 1.0, (0.0, 0.0, 0.0), (), GroundSpec(ground_size, (0.5, 0.5, 0.5, 1.0)), LIGHT)
+
+
+CAMERAS = [
+    Intrinsics(80.0, 90.0, 40.3, 35.7, 96, 64),     # wide, off-centre principal point
+    Intrinsics(120.0, 100.0, 20.0, 70.0, 64, 128),  # tall, far off-centre
+    Intrinsics.canonical(128),
+]
+
+
+@pytest.mark.parametrize("K", CAMERAS, ids=lambda K: f"{K.width}x{K.height}")
+def test_marker_lands_where_the_pinhole_model_says(K):
+    rng = np.random.default_rng(K.width)
+    T_world_cam = look_at(np.array([0.3, -0.2, 0.5]), np.zeros(3))
+    with Renderer(K.width, K.height) as r:
+        r.load_scene(_empty_spec())
+        for _ in range(5):
+            # A known pixel and depth -> a world point (closed form), then a small sphere there.
+            uv = np.array([rng.uniform(10, K.width - 10), rng.uniform(10, K.height - 10)])
+            Z = rng.uniform(0.3, 1.0)
+            X_cam = np.array([(uv[0] - K.cx) / K.fx * Z, (uv[1] - K.cy) / K.fy * Z, Z])
+            X_world = T_world_cam[:3, :3] @ X_cam + T_world_cam[:3, 3]
+            radius = 5.0 * Z / K.fx  # about five pixels
+            shape = p.createVisualShape(p.GEOM_SPHERE, radius=radius, physicsClientId=r.client)
+            body = p.createMultiBody(0, -1, shape, X_world.tolist(), physicsClientId=r.client)
+            r._seg_lut[body] = 7
+            out = r.render(T_world_cam, K, depth=True, segmentation=True)
+            rows, cols = np.nonzero(out.seg == 7)
+            found = np.array([cols.mean() + 0.5, rows.mean() + 0.5])  # pixel centres at +0.5
+            assert np.all(np.abs(found - uv) < 0.5), (uv, found)
+            # Depth at the marker's centre pixel: the front surface along the ray through the
+            # centre, at camera z = Z - radius Z / |X| (loose: pybullet's sphere is a coarse mesh;
+            # the ground test below checks depth exactly).
+            d = out.depth[int(uv[1]), int(uv[0])]
+            assert d == pytest.approx(Z - radius * Z / np.linalg.norm(X_cam), abs=0.3 * radius)
+            p.removeBody(body, physicsClientId=r.client)
+            del r._seg_lut[body]
+
+
+def test_depth_of_the_ground_matches_ray_plane_intersection():
+    K = Intrinsics(70.0, 60.0, 30.0, 26.0, 64, 48)
+    eye = np.array([0.4, -0.3, 0.6])
+    T = look_at(eye, np.array([0.05, 0.02, 0.0]))
+    with Renderer(64, 48) as r:
+        r.load_scene(_empty_spec(ground_size=10.0))
+        out = r.render(T, K, depth=True, segmentation=True)
+    assert np.all(out.seg == 0)
+    for v in range(2, 48, 9):
+        for u in range(2, 64, 11):
+            ray = T[:3, :3] @ np.array([(u + 0.5 - K.cx) / K.fx, (v + 0.5 - K.cy) / K.fy, 1.0])
+            z_expected = -eye[2] / ray[2]  # camera z of the hit, since the ray has z = 1
+            assert out.depth[v, u] == pytest.approx(z_expected, rel=2e-3)
+
+
+def test_projection_matrix_maps_points_to_ndc_of_their_pixels():
+    K = Intrinsics(50.0, 70.0, 21.0, 13.0, 40, 30)
+    P = projection_matrix(K, 0.01, 10.0)
+    X_cv = np.array([0.1, -0.05, 0.8])
+    clip = P @ np.array([X_cv[0], -X_cv[1], -X_cv[2], 1.0])  # OpenGL camera axes
+    ndc = clip[:3] / clip[3]
+    u, v = K.project(X_cv[None])[0]
+    assert ndc[0] == pytest.approx(2 * u / K.width - 1)
+    assert ndc[1] == pytest.approx(1 - 2 * v / K.height)
+    buf = (ndc[2] + 1) / 2
+    assert depth_from_buffer(np.array([buf]), 0.01, 10.0)[0] == pytest.approx(0.8, rel=1e-5)
+
+
+@pytest.fixture(scope="module")
+def spec():
+    return assemble_scene(np.random.default_rng(21), "pybullet_data", SceneConfig(min_objects=3), 1.0, "train", "r")
+
+
+def test_segmentation_labels_ground_and_each_object(spec):
+    K = Intrinsics.canonical(128)
+    T = look_at(np.array(spec.center) + [0.0, -0.05, 0.7], np.array(spec.center))
+    with Renderer(128, 128) as r:
+        r.load_scene(spec)
+        out = r.render(T, K, segmentation=True)
+    labels = set(np.unique(out.seg).tolist())
+    assert 0 in labels and labels <= set(range(-1, len(spec.objects) + 1))
+    assert len(labels & set(range(1, len(spec.objects) + 1))) >= 2
+
+
+def test_rendering_is_deterministic_and_light_matters(spec):
+    K = Intrinsics.canonical(96)
+    T = look_at(np.array(spec.center) + [0.3, -0.2, 0.5], np.array(spec.center))
+    with Renderer(96, 96) as a, Renderer(96, 96) as b:
+        a.load_scene(spec)
+        b.load_scene(spec)
+        img = a.render(T, K).rgb
+        assert np.array_equal(img, a.render(T, K).rgb) and np.array_equal(img, b.render(T, K).rgb)
+        dim = dataclasses.replace(spec.light, ambient=0.1, diffuse=0.2)
+        assert b.render(T, K, dim).rgb.mean() < img.mean() - 5
+        shadowed = dataclasses.replace(spec.light, shadow=not spec.light.shadow)
+        assert not np.array_equal(b.render(T, K, shadowed).rgb, img)
+
+
+def test_textureless_scene_has_no_texture_variation_on_the_ground():
+    spec = assemble_scene(np.random.default_rng(4), "pybullet_data", SceneConfig(textureless=True), 1.0, "train", "t")
+    K = Intrinsics.canonical(64)
+    T = look_at(np.array([0.0, 0.0, 0.6]) + np.array(spec.center), np.array(spec.center))
+    light = dataclasses.replace(spec.light, specular=0.0, shadow=False)
+    with Renderer(64, 64) as r:
+        r.load_scene(spec)
+        out = r.render(T, K, light, segmentation=True)
+    ground = out.rgb[out.seg == 0].astype(np.float64)
+    assert ground.std(0).max() < 3.0  # a flat colour under a directional light
+
+
+def test_renderer_checks_sizes_and_engine():
+    with Renderer(32, 32) as r:
+        r.load_scene(_empty_spec())
+        with pytest.raises(ValueError, match="renderer is 32 x 32"):
+            r.render(np.eye(4), Intrinsics.canonical(64))
+        assert r.name == "pybullet-tinyrenderer"
+    with pytest.raises(ValueError, match="engine"):
+        Renderer(32, 32, engine="vulkan")
