@@ -1,0 +1,378 @@
+"""``cnsdata generate RECIPE --out DIR``: build a dataset of MCAP shards, deterministically.
+
+A dataset is ``num_shards`` independent work units. Shard k holds samples
+``[k S, (k + 1) S)``; consecutive groups of ``samples_per_scene`` samples share a scene. Every
+random draw derives from (recipe seed, purpose, scene or sample index) through numpy's
+SeedSequence, so a shard's bytes depend on the recipe and the code only: not on the number of
+workers, the engine, the order shards finish in, or earlier interrupted runs.
+
+Run again on the same directory, the command verifies the finished shards (sha256 against the
+manifest), rebuilds the rest and ends with the dataset an uninterrupted run would have made;
+when everything is there it says so and does nothing. A directory built from another recipe
+is refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing as mp
+import os
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .errors import UserError
+from .geometry import invert_pose, normalized_label, relative_pose
+from .manifest import SHARD_DIR, Manifest, ShardEntry, add_shard, locked, read_manifest, manifest_path
+from .recipe import SPLITS, DataRecipe, load_data_recipe, recipe_from_dict
+from .shards import Sample, ShardWriter, encode_image, file_sha256
+
+PURPOSES = {"split": 1, "scene": 2, "poses": 3, "focal": 4}
+RENDERER_NAMES = {"tiny": "pybullet-tinyrenderer", "egl": "pybullet-egl"}
+
+
+def rng_for(seed: int, purpose: str, index: int) -> np.random.Generator:
+    """The generator of one draw: a pure function of (seed, purpose, index)."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(PURPOSES[purpose], int(index))))
+
+
+def shard_name(k: int) -> str:
+    return f"shard-{k:05d}.mcap"
+
+
+def scene_split(recipe: DataRecipe, scene_index: int) -> str:
+    w = np.asarray(recipe.split_weights, dtype=np.float64)
+    return SPLITS[int(rng_for(recipe.seed, "split", scene_index).choice(3, p=w / w.sum()))]
+
+
+def library_versions() -> dict:
+    import importlib.metadata as md
+
+    out = {"python": platform.python_version(), "cnsv2-pipeline": __version__}
+    for dist in ("numpy", "scipy", "pybullet", "trimesh", "opencv-python-headless", "mcap", "protobuf"):
+        try:
+            out[dist] = md.version(dist)
+        except md.PackageNotFoundError:
+            out[dist] = "absent"
+    return out
+
+
+def git_revision() -> str:
+    """HEAD of the checkout the package runs from, or "unknown" outside a git checkout."""
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=5
+        )
+        return out.stdout.strip() if out.returncode == 0 else "unknown"
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+
+
+# ------------------------------------------------------------------------------ one shard
+
+
+@dataclass
+class ShardStats:
+    samples: int = 0
+    scenes: int = 0
+    wall_s: float = 0.0
+    render_s: float = 0.0
+    rejections: dict = dataclasses.field(default_factory=dict)
+
+
+class _TimedRenderer:
+    """Wraps a renderer and accumulates the time spent inside ``render``."""
+
+    def __init__(self, renderer):
+        self._r = renderer
+        self.seconds = 0.0
+
+    def render(self, *args, **kwargs):
+        t = time.perf_counter()
+        try:
+            return self._r.render(*args, **kwargs)
+        finally:
+            self.seconds += time.perf_counter() - t
+
+    def __getattr__(self, name):
+        return getattr(self._r, name)
+
+
+class ShardBuilder:
+    """Owns one renderer and the loaded catalog; builds shards of one recipe in a process."""
+
+    def __init__(self, recipe: DataRecipe):
+        from .catalog import load_catalog
+        from .render import Renderer
+
+        self.recipe = recipe
+        self.catalog = load_catalog(recipe.scene.catalog)
+        self.renderer = Renderer(recipe.camera.width, recipe.camera.height, engine=recipe.renderer)
+
+    def close(self):
+        self.renderer.close()
+
+    def provenance(self, k: int) -> dict:
+        r = self.recipe
+        return {
+            "recipe_hash": r.hash,
+            "recipe_name": r.name,
+            "package_version": __version__,
+            "git_revision": git_revision(),
+            "renderer": self.renderer.name,
+            "library_versions": ",".join(f"{a}={b}" for a, b in sorted(library_versions().items())),
+            "seed": str(r.seed),
+            "shard": str(k),
+        }
+
+    def build(self, k: int, out_dir: Path) -> tuple[ShardEntry, ShardStats]:
+        from .scene import assemble_scene
+
+        r = self.recipe
+        S, per_scene = r.output.samples_per_shard, r.output.samples_per_scene
+        stats = ShardStats()
+        t0 = time.perf_counter()
+        timed = _TimedRenderer(self.renderer)
+        path = out_dir / SHARD_DIR / shard_name(k)
+        with ShardWriter(path, self.provenance(k)) as writer:
+            for first in range(k * S, (k + 1) * S, per_scene):
+                scene_index = first // per_scene
+                split = scene_split(r, scene_index)
+                scene_id = f"scene-{scene_index:07d}"
+                spec = assemble_scene(rng_for(r.seed, "scene", scene_index), self.catalog, r.scene, r.scene_scale, split, scene_id)
+                self.renderer.load_scene(spec, {self.catalog.name: self.catalog})
+                spec_dict = spec.to_dict()
+                writer.add_scene(scene_id, spec_dict)
+                stats.scenes += 1
+                for g in range(first, first + per_scene):
+                    writer.add(self._sample(g, spec, split, timed, stats))
+        stats.samples = S
+        stats.wall_s = time.perf_counter() - t0
+        stats.render_s = timed.seconds
+        return ShardEntry(shard_name(k), S, writer.sha256, k * S), stats
+
+    def _sample(self, g: int, spec, split: str, renderer, stats: ShardStats) -> Sample:
+        from .sampling import sample_visible_pair
+
+        r = self.recipe
+        lo, hi = r.camera.focal_scale
+        focal = lo if hi == lo else float(rng_for(r.seed, "focal", g).uniform(lo, hi))
+        K = r.camera.intrinsics(focal)
+        T_des, T_cur, (des, cur), rejections = sample_visible_pair(
+            renderer, spec, rng_for(r.seed, "poses", g), r.poses, K, depth=r.output.store_depth
+        )
+        for key, n in rejections.items():
+            stats.rejections[key] = stats.rejections.get(key, 0) + n
+        center_in_des = (invert_pose(T_des) @ np.append(spec.center, 1.0))[:3]
+        d_star = float(center_in_des[2])
+        label = normalized_label(relative_pose(T_des, T_cur), d_star, None if r.camera.canonical else K)
+        codec = r.output.codec
+        return Sample(
+            index=g,
+            sample_id=f"s{g:09d}",
+            scene_id=spec.scene_id,
+            split=split,
+            d_star=d_star,
+            label=label,
+            T_world_des=T_des,
+            T_world_cur=T_cur,
+            K=K,
+            codec=codec,
+            desired_image=encode_image(des.rgb, codec, r.output.jpeg_quality),
+            current_image=encode_image(cur.rgb, codec, r.output.jpeg_quality),
+            desired_depth=des.depth,
+            current_depth=cur.depth,
+            objects={f"object_{i}": o.T_world_mesh() for i, o in enumerate(spec.objects)},
+        )
+
+
+_BUILDERS: dict[str, ShardBuilder] = {}
+
+
+def build_shard(recipe_dict: dict, k: int, out_dir: str) -> tuple[dict, dict]:
+    """Build shard k of a recipe (a plain function, so process pools and Ray can call it).
+
+    The builder (renderer + catalog) is cached per process and recipe.
+    """
+    recipe = recipe_from_dict(recipe_dict)
+    builder = _BUILDERS.get(recipe.hash)
+    if builder is None:
+        for old in _BUILDERS.values():
+            old.close()
+        _BUILDERS.clear()
+        builder = _BUILDERS[recipe.hash] = ShardBuilder(recipe)
+    entry, stats = builder.build(k, Path(out_dir))
+    return dataclasses.asdict(entry), dataclasses.asdict(stats)
+
+
+# ------------------------------------------------------------------------------ a dataset
+
+
+def _new_manifest(recipe: DataRecipe) -> Manifest:
+    return Manifest(
+        kind="offline",
+        recipe=recipe.to_dict(),
+        recipe_hash=recipe.hash,
+        versions=library_versions(),
+        git_revision=git_revision(),
+        renderer=RENDERER_NAMES[recipe.renderer],
+        planned_shards=recipe.output.num_shards,
+    )
+
+
+def plan(recipe: DataRecipe, out_dir: Path) -> tuple[Manifest | None, list[int]]:
+    """The existing manifest (if any) and the shards still to build; refuses another recipe."""
+    existing = None
+    if manifest_path(out_dir).exists():
+        existing = read_manifest(out_dir)
+        if existing.recipe_hash != recipe.hash:
+            raise UserError(
+                f"was built from a different recipe (hash {existing.recipe_hash[:12]}, this one "
+                f"{recipe.hash[:12]}); choose another --out or delete the directory",
+                out_dir,
+            )
+    pending = []
+    for k in range(recipe.output.num_shards):
+        entry = existing.shard(shard_name(k)) if existing else None
+        path = out_dir / SHARD_DIR / shard_name(k)
+        if entry is not None and path.is_file() and file_sha256(path) == entry.sha256:
+            continue
+        pending.append(k)
+    return existing, pending
+
+
+def generate(
+    recipe: DataRecipe,
+    out_dir: str | Path,
+    workers: int = 1,
+    engine: str = "local",
+    ray_address: str | None = None,
+    progress: bool = True,
+) -> Manifest:
+    """Build (or finish) the dataset of ``recipe`` in ``out_dir``; returns its manifest."""
+    out_dir = Path(out_dir)
+    (out_dir / SHARD_DIR).mkdir(parents=True, exist_ok=True)
+    existing, pending = plan(recipe, out_dir)
+    if not pending:
+        m = existing
+        print(f"cnsdata generate: {out_dir} is complete ({len(m.shards)} shards, {m.num_samples} samples); nothing to do")
+        return m
+    base = existing or _new_manifest(recipe)
+    if existing is None:
+        with locked(out_dir):
+            from .manifest import write_manifest
+
+            write_manifest(out_dir, base)
+    for k in pending:  # leftovers of an interrupted run are rebuilt from scratch
+        (out_dir / SHARD_DIR / (shard_name(k) + ".partial")).unlink(missing_ok=True)
+
+    from tqdm import tqdm
+
+    S = recipe.output.samples_per_shard
+    bar = tqdm(
+        total=len(pending) * S, unit="sample", desc=f"generate {recipe.name}", disable=not progress, dynamic_ncols=True
+    )
+    totals = ShardStats()
+    t0 = time.perf_counter()
+    args = [(recipe.to_dict(), k, str(out_dir)) for k in pending]
+    for entry_d, stats_d in _run(args, workers, engine, ray_address):
+        manifest = add_shard(out_dir, ShardEntry(**entry_d))
+        s = ShardStats(**stats_d)
+        totals.samples += s.samples
+        totals.scenes += s.scenes
+        totals.render_s += s.render_s
+        totals.wall_s += s.wall_s
+        for key, n in s.rejections.items():
+            totals.rejections[key] = totals.rejections.get(key, 0) + n
+        bar.update(s.samples)
+    bar.close()
+    wall = time.perf_counter() - t0
+    share = totals.render_s / totals.wall_s if totals.wall_s else 0.0
+    rej = totals.rejections
+    redraws = rej.get("tries", 0) - totals.samples
+    print(
+        f"cnsdata generate: wrote {len(pending)} shards, {totals.samples} samples, {totals.scenes} scenes "
+        f"in {wall:.1f} s ({totals.samples / wall:.1f} samples/s, {workers} worker(s), engine {engine}); "
+        f"renderer {share:.0%} of worker time; {redraws} pose redraws "
+        f"(centre out of view {rej.get('center_out_of_view', 0)}, few object pixels {rej.get('few_object_pixels', 0)}, "
+        f"blank {rej.get('blank_image', 0)}); dataset {out_dir} holds {manifest.num_samples} samples"
+    )
+    return manifest
+
+
+def _run(args: list[tuple], workers: int, engine: str, ray_address: str | None):
+    if engine == "ray":
+        yield from _run_ray(args, workers, ray_address)
+    elif engine != "local":
+        raise UserError(f"unknown engine {engine!r} (local or ray)")
+    elif workers <= 1:
+        try:
+            for a in args:
+                yield build_shard(*a)
+        finally:
+            for b in _BUILDERS.values():
+                b.close()
+            _BUILDERS.clear()
+    else:
+        # spawn: each worker starts clean and owns one pybullet client.
+        with mp.get_context("spawn").Pool(workers, maxtasksperchild=None) as pool:
+            yield from pool.imap_unordered(_build_shard_star, args)
+
+
+def _build_shard_star(a):
+    return build_shard(*a)
+
+
+def _run_ray(args, workers: int, ray_address: str | None):
+    try:
+        import ray
+    except ImportError:
+        raise UserError("--engine ray needs Ray: pip install 'cnsv2-pipeline[ray]'") from None
+    started = False
+    if not ray.is_initialized():
+        if ray_address:
+            ray.init(address=ray_address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=max(1, workers), include_dashboard=False, log_to_driver=False)
+        started = True
+    try:
+        remote = ray.remote(num_cpus=1)(build_shard)
+        futures = [remote.remote(*a) for a in args]
+        while futures:
+            done, futures = ray.wait(futures, num_returns=1)
+            yield ray.get(done[0])
+    finally:
+        if started:
+            ray.shutdown()
+
+
+# ------------------------------------------------------------------------------ command line
+
+
+def configure_parser(p) -> None:
+    p.add_argument("recipe", help="data recipe (TOML), e.g. recipes/data/tiny.toml")
+    p.add_argument("--out", required=True, help="dataset directory to create or finish")
+    p.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
+    p.add_argument("--engine", choices=["local", "ray"], default="local", help="local process pool or Ray tasks")
+    p.add_argument("--ray-address", default=None, help="address of an existing Ray cluster (engine ray)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a recipe value")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    from .config import apply_override, parse_override
+
+    overrides: dict = {}
+    for text in args.set:
+        apply_override(overrides, *parse_override(text))
+    recipe = load_data_recipe(args.recipe, overrides)
+    if args.workers < 1:
+        raise UserError("--workers must be at least 1")
+    generate(recipe, args.out, args.workers, args.engine, args.ray_address, progress=not args.no_progress)
+    return 0
