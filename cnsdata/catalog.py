@@ -216,7 +216,7 @@ def _converted_obj(src: str, sha: str) -> str:
 
 
 @lru_cache(maxsize=4096)
-def hull_points(path: str, max_points: int = 64) -> np.ndarray:
+def hull_points(path: str, max_points: int = 256) -> np.ndarray:
     """Vertices of the convex hull of a mesh file [N, 3] (file units), at most ``max_points``
     (farthest-point subsampled): a small, cheap collision shape for settling."""
     import trimesh

@@ -118,6 +118,8 @@ class Renderer:
         self._renderer_flag = p.ER_BULLET_HARDWARE_OPENGL if engine == "egl" else p.ER_TINY_RENDERER
         self.spec: SceneSpec | None = None
         self._seg_lut: dict[int, int] = {}
+        self._textures: dict[str, int] = {}
+        self._scenes_since_reset = 0
         self.near, self.far = NEAR_PER_SCALE, FAR_PER_SCALE
 
     def _load_egl(self) -> None:
@@ -153,8 +155,28 @@ class Renderer:
 
     # -- scene ----------------------------------------------------------------------------
 
+    RESET_EVERY = 256
+    """Scenes between full resets of the client. In between, a new scene removes the old
+    bodies but keeps loaded textures (decoding one costs a few ms); the reset bounds the
+    memory that visual shapes and textures hold."""
+
     def _texture_id(self, tex) -> int:
-        return self._p.loadTexture(texture_path(tex), physicsClientId=self.client)
+        path = texture_path(tex)
+        if path not in self._textures:
+            self._textures[path] = self._p.loadTexture(path, physicsClientId=self.client)
+        return self._textures[path]
+
+    def _clear(self) -> None:
+        p, c = self._p, self.client
+        if self._scenes_since_reset >= self.RESET_EVERY or not self._seg_lut:
+            p.resetSimulation(physicsClientId=c)
+            self._textures.clear()
+            self._scenes_since_reset = 0
+        else:
+            for body in self._seg_lut:
+                p.removeBody(body, physicsClientId=c)
+        self._seg_lut = {}
+        self._scenes_since_reset += 1
 
     def load_scene(self, spec: SceneSpec, catalogs: dict | None = None) -> None:
         """Build ``spec``'s ground and objects (visual bodies only), replacing any scene.
@@ -163,9 +185,8 @@ class Renderer:
         :func:`~cnsdata.catalog.load_catalog` finds them by name.
         """
         p, c = self._p, self.client
-        p.resetSimulation(physicsClientId=c)
+        self._clear()
         catalogs = dict(catalogs or {})
-        self._seg_lut = {}
         g = spec.ground
         h, rep = g.size / 2.0, g.texture_repeat
         ground_shape = p.createVisualShape(

@@ -50,7 +50,7 @@ class PoseConfig:
     """Rotation about the current camera's y axis."""
     current_rx_deg: tuple[float, float] = (-10.0, 10.0)
     """Rotation about the current camera's x axis."""
-    min_object_fraction: float = 0.02
+    min_object_fraction: float = 0.005
     """Least fraction of object pixels (segmentation) in each image of a pair."""
     max_tries: int = 50
     """Draws per pair before giving up with an error."""
@@ -111,8 +111,9 @@ def center_in_view(T_world_cam: np.ndarray, K: Intrinsics, center) -> bool:
 
 def is_blank(rgb: np.ndarray, min_std: float = 2.0) -> bool:
     """An image with (nearly) no contrast: every channel's standard deviation below
-    ``min_std`` grey levels."""
-    return bool(np.asarray(rgb, dtype=np.float32).reshape(-1, 3).std(0).max() < min_std)
+    ``min_std`` grey levels (measured on every 4th row and column, for speed)."""
+    sub = np.asarray(rgb)[::4, ::4].reshape(-1, 3).astype(np.float32)
+    return bool(sub.std(0).max() < min_std)
 
 
 class VisibilityError(UserError):

@@ -56,7 +56,7 @@ class SceneConfig:
     """Fewest objects in a scene."""
     max_objects: int = 6
     """Most objects in a scene (uniform count in [min_objects, max_objects])."""
-    size_radius: tuple[float, float] = (0.04, 0.12)
+    size_radius: tuple[float, float] = (0.05, 0.15)
     """Bounding radius of each object in metres, drawn uniformly."""
     placement_radius: float = 0.18
     """Objects are dropped at xy uniform in a disc of this radius (metres) around the centre."""
@@ -91,7 +91,7 @@ class SceneConfig:
     """Specular coefficient range of the light."""
     shadow_probability: float = 0.5
     """Probability that the light casts shadows."""
-    settle_steps: int = 360
+    settle_steps: int = 480
     """Most physics steps (1/240 s each) to settle; stops earlier once everything is at rest."""
     textures: TextureConfig = field(default_factory=TextureConfig)
     """Texture sources (recipe section ``[textures]``)."""
@@ -300,6 +300,8 @@ class _Physics:
 
 GRAVITY = 9.81
 TIMESTEP = 1.0 / 240.0
+ROLLING_FRICTION = 0.03
+ANGULAR_DAMPING = 0.4
 
 
 def settle(hulls: list[np.ndarray], positions: np.ndarray, quats: np.ndarray, max_steps: int
@@ -324,18 +326,21 @@ def settle(hulls: list[np.ndarray], positions: np.ndarray, quats: np.ndarray, ma
     for pts, pos, q in zip(hulls, positions, quats):
         shape = p.createCollisionShape(p.GEOM_MESH, vertices=np.asarray(pts).tolist(), physicsClientId=c)
         b = p.createMultiBody(0.2, shape, -1, list(map(float, pos)), list(map(float, q)), physicsClientId=c)
-        p.changeDynamics(b, -1, lateralFriction=0.9, rollingFriction=0.002, spinningFriction=0.002,
-                         linearDamping=0.2, angularDamping=0.4, physicsClientId=c)
+        p.changeDynamics(b, -1, lateralFriction=0.9, rollingFriction=ROLLING_FRICTION,
+                         spinningFriction=ROLLING_FRICTION, linearDamping=0.2, angularDamping=ANGULAR_DAMPING,
+                         physicsClientId=c)
         bodies.append(b)
-    steps = 0
+    steps, calm = 0, 0
     while steps < max_steps:
         for _ in range(20):
             p.stepSimulation(physicsClientId=c)
         steps += 20
-        if steps >= 60 and all(
-            np.linalg.norm(v) < 0.005 and np.linalg.norm(w) < 0.05
-            for v, w in (p.getBaseVelocity(b, physicsClientId=c) for b in bodies)
-        ):
+        # At rest when every body is slow at two checks in a row (one check can catch a
+        # wobbling body at its turning point).
+        slow = all(np.linalg.norm(v) < 0.005 and np.linalg.norm(w) < 0.05
+                   for v, w in (p.getBaseVelocity(b, physicsClientId=c) for b in bodies))
+        calm = calm + 1 if slow else 0
+        if steps >= 60 and calm >= 2:
             break
     out_pos, out_q = [], []
     for b in bodies:
@@ -390,12 +395,15 @@ def _place(rng: np.random.Generator, radii: np.ndarray, placement_radius: float)
 
 
 def assemble_scene(rng: np.random.Generator, catalog: Catalog | str, cfg: SceneConfig, scene_scale: float,
-                   split: str, scene_id: str) -> SceneSpec:
+                   split: str, scene_id: str, timings: dict | None = None) -> SceneSpec:
     """Draw and settle one scene (see the module docstring); deterministic in ``rng``'s state.
 
     ``catalog`` is a :class:`~cnsdata.catalog.Catalog` or a name/path for
-    :func:`~cnsdata.catalog.load_catalog`; only its meshes of ``split`` are used.
+    :func:`~cnsdata.catalog.load_catalog`; only its meshes of ``split`` are used. When
+    ``timings`` is a dict, the seconds spent on collision hulls and on settling are added to
+    its ``"hulls"`` and ``"settle"`` keys (for the benchmark).
     """
+    import time
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
     if not (scene_scale > 0 and math.isfinite(scene_scale)):
@@ -417,12 +425,17 @@ def assemble_scene(rng: np.random.Generator, catalog: Catalog | str, cfg: SceneC
     start = _place(rng, radii, cfg.placement_radius)
 
     # 2. Settle convex hulls centred on each mesh's bounds centre.
+    t0 = time.perf_counter()
     scales = radii / np.array([e.radius for e in entries])
     hulls = []
     for e, s in zip(entries, scales):
         pts = hull_points(cat.render_path(e))
         hulls.append((pts - np.asarray(e.center)) * s)
+    t1 = time.perf_counter()
     pos, quats, _ = settle(hulls, start, rots.as_quat(), cfg.settle_steps)
+    if timings is not None:
+        timings["hulls"] = timings.get("hulls", 0.0) + t1 - t0
+        timings["settle"] = timings.get("settle", 0.0) + time.perf_counter() - t1
 
     # 3. Materials.
     objects = []

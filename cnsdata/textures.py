@@ -53,6 +53,9 @@ class TextureConfig:
     """Extra folders of images (searched recursively for png/jpg/jpeg/bmp/tga)."""
     size: int = 256
     """Side of procedural textures in pixels (a power of two keeps GPU renderers happy)."""
+    procedural_pool: int = 4096
+    """Procedural seeds are drawn from [0, procedural_pool): this many textures per pattern, so
+    that the on-disk cache is hit once warm (making one costs 1-40 ms, loading it ~1 ms)."""
 
     def __post_init__(self):
         if not (0.0 <= self.procedural_weight <= 1.0):
@@ -63,6 +66,8 @@ class TextureConfig:
             raise ValueError("image_folders must be a tuple of folder paths")
         if not (16 <= self.size <= 4096):
             raise ValueError(f"size must be in [16, 4096] pixels, got {self.size}")
+        if not (1 <= self.procedural_pool <= 2**31):
+            raise ValueError(f"procedural_pool must be in [1, 2**31], got {self.procedural_pool}")
 
 
 @dataclass(frozen=True)
@@ -349,5 +354,6 @@ def sample_texture(rng: np.random.Generator, cfg: TextureConfig) -> TextureSpec:
     procedural = rng.random() < cfg.procedural_weight
     if procedural or not images:
         pattern = PATTERNS[int(rng.integers(len(PATTERNS)))]
-        return TextureSpec(kind="procedural", pattern=pattern, seed=int(rng.integers(2**31)), size=cfg.size)
+        return TextureSpec(kind="procedural", pattern=pattern, seed=int(rng.integers(cfg.procedural_pool)),
+                           size=cfg.size)
     return images[int(rng.integers(len(images)))]

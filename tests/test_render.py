@@ -105,8 +105,11 @@ def test_segmentation_labels_ground_and_each_object(spec):
 def test_rendering_is_deterministic_and_light_matters(spec):
     K = Intrinsics.canonical(96)
     T = look_at(np.array(spec.center) + [0.3, -0.2, 0.5], np.array(spec.center))
+    other = assemble_scene(np.random.default_rng(22), "pybullet_data", SceneConfig(), 1.0, "train", "o")
     with Renderer(96, 96) as a, Renderer(96, 96) as b:
         a.load_scene(spec)
+        b.load_scene(other)  # b has a history (bodies removed, textures kept): same pixels
+        b.render(T, K)
         b.load_scene(spec)
         img = a.render(T, K).rgb
         assert np.array_equal(img, a.render(T, K).rgb) and np.array_equal(img, b.render(T, K).rgb)

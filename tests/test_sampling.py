@@ -145,13 +145,15 @@ def test_impossible_constraint_raises_with_counts(scene_and_renderer):
 
 
 def test_all_background_images_are_redrawn(scene_and_renderer):
-    spec, r = scene_and_renderer
-    # Cameras 15 m away near the horizon: the ground fills the view, the objects are far
-    # below a pixel. Even with no minimum fraction, an image without object pixels is redrawn.
-    cfg = PoseConfig(desired_radius=(15.0, 15.0), current_radius=(15.0, 15.0), desired_elevation_deg=(1.0, 2.0),
-                     current_elevation_deg=(1.0, 2.0), min_object_fraction=0.0, max_tries=4)
-    with pytest.raises(VisibilityError) as exc:
-        sample_visible_pair(r, spec, np.random.default_rng(0), cfg, Intrinsics.canonical(64))
+    spec, _ = scene_and_renderer
+    # The same scene with its objects shrunk to a hundredth: from the usual distances they
+    # cover no pixel. Even with no minimum fraction, an image without object pixels is redrawn.
+    specks = dataclasses.replace(spec, objects=tuple(dataclasses.replace(o, scale=o.scale / 100) for o in spec.objects))
+    cfg = PoseConfig(min_object_fraction=0.0, max_tries=4)
+    with Renderer(64, 64) as r:
+        r.load_scene(specks)
+        with pytest.raises(VisibilityError) as exc:
+            sample_visible_pair(r, specks, np.random.default_rng(0), cfg, Intrinsics.canonical(64))
     assert exc.value.rejections["few_object_pixels"] == 4
 
 

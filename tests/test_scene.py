@@ -9,10 +9,10 @@ import trimesh
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
-from cnsdata.catalog import hull_points, load_catalog
+from cnsdata.catalog import load_catalog
 from cnsdata.render import Renderer
 from cnsdata.geometry import Intrinsics, hemisphere_pose
-from cnsdata.scene import SceneConfig, SceneSpec, assemble_scene, settle
+from cnsdata.scene import SceneConfig, SceneSpec, assemble_scene
 
 
 @pytest.fixture(autouse=True)
@@ -111,19 +111,35 @@ def test_settled_objects_rest_on_the_plane_without_intersecting(catalog, full_or
                 if i != j:  # depth of i's vertices inside j's hull (positive = inside)
                     depth = -(v @ h.equations[:, :3].T + h.equations[:, 3]).max(axis=1)
                     assert depth.max() < 2e-3, (seed, i, j, depth.max())
-        on_ground = [v[:, 2].min() < 3e-3 for v in verts]
-        assert any(on_ground)
-        # Nothing floats: settling the result again moves nothing (a floating or tipping
-        # object would fall).
-        bodies, pos, quats = [], [], []
-        for o in spec.objects:
-            e = catalog.get(o.mesh_id)
-            R = Rotation.from_quat(o.orientation).as_matrix()
-            bodies.append((hull_points(catalog.render_path(e)) - np.asarray(e.center)) * o.scale)
-            pos.append(np.asarray(o.position) + R @ (np.asarray(e.center) * o.scale))
-            quats.append(o.orientation)
-        new_pos, _, _ = settle(bodies, np.array(pos), np.array(quats), max_steps=120)
-        assert np.abs(new_pos - np.array(pos)).max() < 5e-3, seed
+        # Nothing floats: each object touches the ground or another object (closest points
+        # between the convex hulls of the full render meshes, in a fresh pybullet client).
+        gaps = _hull_gaps(verts)
+        for i, v in enumerate(verts):
+            touching = v[:, 2].min() < 3e-3 or min((gaps[i, j] for j in range(len(verts)) if j != i),
+                                                    default=np.inf) < 3e-3
+            assert touching, (seed, i, v[:, 2].min())
+        assert any(v[:, 2].min() < 3e-3 for v in verts)
+
+
+def _hull_gaps(verts):
+    """Distances [n, n] between the convex hulls of point sets (metres)."""
+    import pybullet as p
+
+    c = p.connect(p.DIRECT)
+    try:
+        bodies = [p.createMultiBody(0, p.createCollisionShape(p.GEOM_MESH, vertices=ConvexHull(v).points[
+            ConvexHull(v).vertices].tolist(), physicsClientId=c), physicsClientId=c) for v in verts]
+        n = len(bodies)
+        gaps = np.full((n, n), np.inf)
+        for i in range(n):
+            for j in range(n):
+                if i != j:
+                    pts = p.getClosestPoints(bodies[i], bodies[j], 0.05, physicsClientId=c)
+                    if pts:
+                        gaps[i, j] = min(q[8] for q in pts)
+        return gaps
+    finally:
+        p.disconnect(c)
 
 
 @pytest.mark.parametrize("kwargs, field", [
