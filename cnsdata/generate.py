@@ -15,6 +15,7 @@ is refused.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import multiprocessing as mp
 import os
 import platform
@@ -51,10 +52,11 @@ def scene_split(recipe: DataRecipe, scene_index: int) -> str:
     return SPLITS[int(rng_for(recipe.seed, "split", scene_index).choice(3, p=w / w.sum()))]
 
 
+@functools.lru_cache(maxsize=1)
 def library_versions() -> dict:
     import importlib.metadata as md
 
-    out = {"python": platform.python_version(), "cnsv2-pipeline": __version__}
+    out = {"python": platform.python_version(), "cnsv2-pipeline": __version__}  # cached: asked once per shard
     for dist in ("numpy", "scipy", "pybullet", "trimesh", "opencv-python-headless", "mcap", "protobuf"):
         try:
             out[dist] = md.version(dist)
@@ -63,6 +65,7 @@ def library_versions() -> dict:
     return out
 
 
+@functools.lru_cache(maxsize=1)
 def git_revision() -> str:
     """HEAD of the checkout the package runs from, or "unknown" outside a git checkout."""
     try:
