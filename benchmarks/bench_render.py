@@ -88,6 +88,7 @@ def main() -> None:
     head = ("px", "frame ms", "rgb-only ms", "frames/pair", "tries/pair", "assemble ms", "(hulls", "settle)",
             "load ms", "sampler ms", "pose us", "pair ms", "non-render %")
     print(" | ".join(head))
+    rows = []
     for size in args.sizes:
         b = bench(size, args.scenes, args.engine, args.seed)
         non_render = b["pair_ms"] - b["frame_ms"] * b["frames_per_pair"]
@@ -96,6 +97,17 @@ def main() -> None:
             f"{b['tries_per_pair']:.2f}", f"{b['assemble_ms']:.1f}", f"{b['hulls_ms']:.1f}", f"{b['settle_ms']:.1f}",
             f"{b['load_ms']:.1f}", f"{b['sample_overhead_ms']:.2f}", f"{b['pose_us']:.0f}", f"{b['pair_ms']:.1f}",
             f"{100 * non_render / b['pair_ms']:.0f}"]))
+        rows.append(b)
+    # A scene is built once and shared by samples_per_scene pairs: the non-render share then.
+    print("\nnon-render share of wall time when a scene serves S pairs (scene = assemble + load;"
+          " pair = sampler overhead + its renders)")
+    print("px | scene ms | pair render ms | pair other ms | S=1 | S=4 | S=16 | S=64")
+    for b in rows:
+        scene = b["assemble_ms"] + b["load_ms"]
+        render = b["frame_ms"] * b["frames_per_pair"]
+        other = b["sample_overhead_ms"]
+        shares = [100 * (scene / S + other) / (scene / S + other + render) for S in (1, 4, 16, 64)]
+        print(f"{b['size']} | {scene:.1f} | {render:.1f} | {other:.2f} | " + " | ".join(f"{x:.0f} %" for x in shares))
 
 
 if __name__ == "__main__":

@@ -66,8 +66,9 @@ def pair_caption(item) -> str:
     spec = item["scene"]
     names = ", ".join(o.mesh_id.replace("random_", "r") for o in spec.objects)
     light = " light changes" if spec.light_current is not None else ""
+    line2 = f"{len(spec.objects)} obj: {names}"
     return (f"|dt| {dt * 100:.1f} cm  |dR| {dr:.1f} deg  redraws {item['rejections']['tries'] - 1}{light}\n"
-            f"{len(spec.objects)} obj: {names}"[:90])
+            + (line2 if len(line2) <= 60 else line2[:57] + "..."))
 
 
 def configure_parser(parser) -> None:

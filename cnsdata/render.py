@@ -181,12 +181,16 @@ class Renderer:
     def load_scene(self, spec: SceneSpec, catalogs: dict | None = None) -> None:
         """Build ``spec``'s ground and objects (visual bodies only), replacing any scene.
 
-        ``catalogs`` optionally maps the objects' catalog names to loaded catalogs; otherwise
-        :func:`~cnsdata.catalog.load_catalog` finds them by name.
+        ``catalogs`` optionally maps catalog names to loaded catalogs (an object's catalog is
+        matched by name or manifest path); otherwise :func:`~cnsdata.catalog.load_catalog`
+        finds it by the name or path stored in the spec.
         """
         p, c = self._p, self.client
         self._clear()
         catalogs = dict(catalogs or {})
+        for cat in list(catalogs.values()):
+            if getattr(cat, "manifest_path", None) is not None:
+                catalogs.setdefault(str(cat.manifest_path.resolve()), cat)
         g = spec.ground
         h, rep = g.size / 2.0, g.texture_repeat
         ground_shape = p.createVisualShape(

@@ -191,6 +191,19 @@ def _pattern_gradient(rng, size):
     return _colorize(np.clip(t, 0, 1), _palette(rng, int(rng.integers(2, 5))))
 
 
+def _half_res(fn):
+    """Draw a pattern at half the size and upsample it: 4x cheaper for per-pixel loops whose
+    shapes are smooth at that scale."""
+
+    def wrapped(rng, size):
+        small = fn(rng, max(8, size // 2))
+        return cv2.resize(small, (size, size), interpolation=cv2.INTER_LINEAR)
+
+    wrapped.__name__ = fn.__name__
+    return wrapped
+
+
+@_half_res
 def _pattern_blobs(rng, size):
     colors = _palette(rng, int(rng.integers(3, 7)))
     img = np.tile(colors[0], (size, size, 1))
@@ -205,6 +218,7 @@ def _pattern_blobs(rng, size):
     return img
 
 
+@_half_res
 def _pattern_cells(rng, size):
     n = int(rng.integers(6, 40))
     pts = rng.random((n, 2))
