@@ -39,6 +39,10 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tga")
 
 TEXTURE_KINDS = ("procedural", "pybullet_data", "image")
 
+GENERATOR_VERSION = 3
+"""Version of the procedural generator; part of every cache key, so a change to the
+patterns never serves stale cached pixels. Bump it whenever a pattern's output changes."""
+
 
 @dataclass(frozen=True)
 class TextureConfig:
@@ -103,7 +107,7 @@ class TextureSpec:
 
     def key(self) -> str:
         """A short hash naming this texture (cache file name)."""
-        blob = json.dumps(self.to_dict(), sort_keys=True).encode()
+        blob = json.dumps({**self.to_dict(), "generator": GENERATOR_VERSION}, sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:20]
 
 
@@ -218,7 +222,6 @@ def _pattern_blobs(rng, size):
     return img
 
 
-@_half_res
 def _pattern_cells(rng, size):
     n = int(rng.integers(6, 40))
     pts = rng.random((n, 2))

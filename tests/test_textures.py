@@ -96,3 +96,12 @@ def test_texture_config_validates(kwargs, field):
 def test_texture_spec_round_trip():
     for spec in (TextureSpec(pattern="blobs", seed=11, size=128), TextureSpec(kind="image", path="/a/b.png")):
         assert TextureSpec.from_dict(spec.to_dict()) == spec
+
+
+def test_cache_key_changes_with_the_generator_version(monkeypatch):
+    import cnsdata.textures as textures
+
+    spec = TextureSpec(pattern="noise", seed=1, size=32)
+    before = spec.key()
+    monkeypatch.setattr(textures, "GENERATOR_VERSION", textures.GENERATOR_VERSION + 1)
+    assert spec.key() != before  # stale cached pixels of an older generator are never served
