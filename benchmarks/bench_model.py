@@ -13,6 +13,7 @@
 
     .venv/bin/python benchmarks/bench_model.py            # everything (a few minutes on 2 cores)
     .venv/bin/python benchmarks/bench_model.py --quick    # fewer repeats, smoke test
+    .venv/bin/python benchmarks/bench_model.py --threads 1  # steadier on a shared machine
 """
 
 from __future__ import annotations
@@ -180,11 +181,16 @@ def main(argv=None):
     p.add_argument("--batch", type=int, default=4, help="batch of the P benchmark")
     p.add_argument("--quick", action="store_true", help="few repeats (smoke test)")
     p.add_argument("--amp", action="store_true", help="also time the network under bf16 autocast")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch intra-op threads (default: torch's choice). On a shared machine 1 is "
+                        "steadier: a busy core stalls every parallel op of a 2-thread run")
     p.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.child:
         v, n, K, B = a.child
         return peak_memory_child(v, int(n), int(K), int(B))
+    if a.threads:
+        torch.set_num_threads(a.threads)
     device = torch.device(a.device)
     repeats = 3 if a.quick else 10
     print(f"# bench_model: {machine(device)}")

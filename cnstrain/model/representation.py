@@ -41,11 +41,6 @@ def bspline2(a: torch.Tensor) -> torch.Tensor:
     return torch.where(a < 0.5, 0.75 - a * a, torch.where(a < 1.5, 0.5 * (1.5 - a) ** 2, torch.zeros_like(a)))
 
 
-def anchor_positions(n: int, K: int, dtype=torch.float64) -> torch.Tensor:
-    """Anchor coordinates [K] along an axis of n patches: -n + (2 n / K)(j + 0.5)."""
-    return -n + (2.0 * n / K) * (torch.arange(K, dtype=dtype) + 0.5)
-
-
 def axis_kernel(n: int, K: int, dtype=torch.float32, device=None) -> torch.Tensor:
     """A[i, j, k] = kappa((x_d^k - x_c^i - a_j) / g) [n, K, n] along one axis of n patches."""
     i = torch.arange(n, device=device).view(n, 1, 1)
@@ -105,14 +100,14 @@ def splat_to_anchors_scatter(S: torch.Tensor, grid: tuple[int, int], K: int) -> 
     particle adds to its 3 x 3 nearest anchors. Same result as :func:`splat_to_anchors`; kept
     as the benchmark's comparison point."""
     H, W = grid
-    B = S.shape[0]
+    B, dev = S.shape[0], S.device
 
     def axis_targets(n):
         # For current c and desired d along one axis: 3 candidate anchors and their weights.
-        c = torch.arange(n).view(n, 1, 1)
-        d = torch.arange(n).view(1, n, 1)
+        c = torch.arange(n, device=dev).view(n, 1, 1)
+        d = torch.arange(n, device=dev).view(1, n, 1)
         u2n = K * (d - c + n) - n  # 2n * (continuous anchor index u)
-        j = torch.div(u2n + n, 2 * n, rounding_mode="floor") + torch.tensor([-1, 0, 1])  # round(u) +- 1
+        j = torch.div(u2n + n, 2 * n, rounding_mode="floor") + torch.tensor([-1, 0, 1], device=dev)  # round(u) +- 1
         w = bspline2((u2n - 2 * n * j).to(S.dtype) / (2 * n))
         valid = (j >= 0) & (j < K)
         return j.clamp(0, K - 1), w * valid  # [n, n, 3]
@@ -121,13 +116,13 @@ def splat_to_anchors_scatter(S: torch.Tensor, grid: tuple[int, int], K: int) -> 
     jx, wx = axis_targets(W)  # [w_c, w_d, 3]
     # Broadcast to [h_c, w_c, h_d, w_d, 3 (y), 3 (x)].
     wgt = wy[:, None, :, None, :, None] * wx[None, :, None, :, None, :]
-    hc = torch.arange(H).view(H, 1, 1, 1, 1, 1)
-    wc = torch.arange(W).view(1, W, 1, 1, 1, 1)
+    hc = torch.arange(H, device=dev).view(H, 1, 1, 1, 1, 1)
+    wc = torch.arange(W, device=dev).view(1, W, 1, 1, 1, 1)
     target = ((hc * W + wc) * K + jy[:, None, :, None, :, None]) * K + jx[None, :, None, :, None, :]
     target = target.expand(H, W, H, W, 3, 3).reshape(-1)
-    den = torch.zeros(H * W * K * K, dtype=S.dtype).index_add_(0, target, wgt.reshape(-1))
+    den = torch.zeros(H * W * K * K, dtype=S.dtype, device=dev).index_add_(0, target, wgt.reshape(-1))
     values = (S.reshape(B, H, W, H, W, 1, 1) * wgt).reshape(B, -1)
-    num = torch.zeros(B, H * W * K * K, dtype=S.dtype).index_add_(1, target, values)
+    num = torch.zeros(B, H * W * K * K, dtype=S.dtype, device=dev).index_add_(1, target, values)
     P = num * _safe_inverse(den)
     return P.view(B, H, W, K * K).permute(0, 3, 1, 2)
 
