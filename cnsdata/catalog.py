@@ -189,6 +189,48 @@ class Catalog:
         return _converted_obj(src, entry.sha256)
 
 
+    def textured_render_path(self, entry: CatalogEntry) -> str:
+        """An OBJ with texture coordinates, for applying a random texture: the mesh itself when
+        it is textured, else a cached copy with box-projected UVs (:func:`box_uv_obj`)."""
+        if entry.textured:
+            return self.render_path(entry)
+        return box_uv_obj(self.render_path(entry), entry.sha256, entry.center, entry.radius)
+
+
+UV_VERSION = 1
+"""Version of :func:`box_uv_obj`'s output; part of its cache key."""
+
+
+@lru_cache(maxsize=4096)
+def box_uv_obj(src: str, sha: str, center: tuple, radius: float) -> str:
+    """Copy of an OBJ with per-face box-projected texture coordinates, cached by sha256.
+
+    Each triangle is projected along the axis its normal is closest to; UVs are the other two
+    coordinates relative to the bounds centre divided by the bounding radius, so a texture
+    repeats about once across the object. Faces are unshared (three vertices each).
+    """
+    import trimesh
+
+    from .textures import atomic_write_bytes, cache_dir
+
+    out = cache_dir() / "meshes" / f"{sha[:32]}-uv{UV_VERSION}.obj"
+    if out.is_file():
+        return str(out)
+    mesh = trimesh.load(src, force="mesh")
+    tri = np.asarray(mesh.vertices)[np.asarray(mesh.faces)]  # [F, 3, 3]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    axis = np.argmax(np.abs(normals), axis=1)
+    keep = np.array([[1, 2], [0, 2], [0, 1]])[axis]  # [F, 2] the two other coordinates
+    rel = (tri - np.asarray(center)) / float(radius)
+    uv = np.take_along_axis(rel, keep[:, None, :].repeat(3, axis=1), axis=2) * 0.5 + 0.5  # [F, 3, 2]
+    lines = ["# box-projected UVs by cnsdata"]
+    lines += [f"v {x:.7g} {y:.7g} {z:.7g}" for x, y, z in tri.reshape(-1, 3)]
+    lines += [f"vt {u:.6f} {v:.6f}" for u, v in uv.reshape(-1, 2)]
+    lines += [f"f {3 * i + 1}/{3 * i + 1} {3 * i + 2}/{3 * i + 2} {3 * i + 3}/{3 * i + 3}" for i in range(len(tri))]
+    atomic_write_bytes(out, ("\n".join(lines) + "\n").encode())
+    return str(out)
+
+
 @lru_cache(maxsize=4096)
 def _converted_obj(src: str, sha: str) -> str:
     """Convert a GLB/glTF/PLY/STL mesh to OBJ (+ MTL and texture) in the cache, atomically."""

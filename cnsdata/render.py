@@ -205,7 +205,8 @@ class Renderer:
             if o.catalog not in catalogs:
                 catalogs[o.catalog] = load_catalog(o.catalog)
             cat = catalogs[o.catalog]
-            path = cat.render_path(cat.get(o.mesh_id))
+            entry = cat.get(o.mesh_id)
+            path = cat.textured_render_path(entry) if o.texture is not None else cat.render_path(entry)
             shape = p.createVisualShape(p.GEOM_MESH, fileName=path, meshScale=[o.scale] * 3,
                                         rgbaColor=list(o.rgba), specularColor=[o.specular] * 3, physicsClientId=c)
             body = p.createMultiBody(0, -1, shape, list(o.position), list(o.orientation), physicsClientId=c)

@@ -161,3 +161,20 @@ def test_catalog_list_shows_builtin(capsys):
 def test_unknown_catalog_is_a_user_error():
     with pytest.raises(UserError, match="no catalog named"):
         load_catalog("no_such_catalog")
+
+
+def test_box_uv_copy_keeps_the_geometry_and_adds_uvs():
+    cat = load_catalog("pybullet_data")
+    e = cat.get("random_000")
+    assert not e.textured
+    path = cat.textured_render_path(e)
+    assert path != cat.render_path(e) and path.endswith(".obj")
+    lines = Path(path).read_text().splitlines()
+    n_v = sum(l.startswith("v ") for l in lines)
+    n_vt = sum(l.startswith("vt ") for l in lines)
+    assert n_v == n_vt == 3 * e.faces
+    back = trimesh.load(path, force="mesh", process=False)
+    np.testing.assert_allclose(back.bounds, e.bounds, atol=1e-5)
+    uv = np.array([[float(x) for x in l.split()[1:]] for l in lines if l.startswith("vt ")])
+    assert uv.min() >= -1e-6 and uv.max() <= 1 + 1e-6 and uv.std() > 0.05
+    assert cat.textured_render_path(cat.get("duck")) == cat.render_path(cat.get("duck"))  # own UVs

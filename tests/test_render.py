@@ -139,3 +139,27 @@ def test_renderer_checks_sizes_and_engine():
         assert r.name == "pybullet-tinyrenderer"
     with pytest.raises(ValueError, match="engine"):
         Renderer(32, 32, engine="vulkan")
+
+
+def test_a_texture_shows_on_a_mesh_without_uvs():
+    from cnsdata.textures import TextureSpec
+
+    spec = assemble_scene(np.random.default_rng(3), "pybullet_data", SceneConfig(min_objects=1, max_objects=1,
+                                                                                 textureless=True), 1.0, "train", "u")
+    o = spec.objects[0]
+    flat = dataclasses.replace(o, rgba=(1.0, 1.0, 1.0, 1.0), specular=0.0)
+    checker = dataclasses.replace(flat, texture=TextureSpec(pattern="checker", seed=5, size=64))
+    K = Intrinsics.canonical(128)
+    T = look_at(np.array(spec.center) + [0.0, -0.1, 0.35], np.array(spec.center))
+    # Ambient light only: a flat colour renders flat, so any contrast comes from the texture.
+    light = dataclasses.replace(spec.light, shadow=False, ambient=1.0, diffuse=0.0, specular=0.0)
+    stds = []
+    with Renderer(128, 128) as r:
+        for obj in (flat, checker):
+            s = dataclasses.replace(spec, objects=(obj,))
+            r.load_scene(s)
+            out = r.render(T, K, light, segmentation=True)
+            pix = out.rgb[out.seg == 1].astype(np.float64)
+            assert len(pix) > 200
+            stds.append(pix.std(0).max())
+    assert stds[0] < 2.0 and stds[1] > 20.0
