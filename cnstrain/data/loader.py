@@ -1,0 +1,460 @@
+"""The streaming loader: an ``IterableDataset`` of batches over MCAP shards.
+
+How an epoch is cut (docs/loader.md has the whole story):
+
+* the epoch's global sequence of samples comes from :mod:`.order` (a pure function of
+  seed, epoch and the shard snapshot taken at the epoch's start);
+* rank r of R takes global positions r, r + R, r + 2R, ... up to ``N // R`` samples each
+  (the global tail of ``N % R`` samples is dropped, a different one every epoch);
+* a rank's samples are cut into batches of ``batch_size`` consecutive local positions and
+  batch k goes to DataLoader worker k % W. The DataLoader asks its workers round-robin, so
+  the main process receives batch 0, 1, 2, ... whatever W is: the sequence of batches (and
+  of samples) is the same for any number of workers.
+
+The dataset yields whole batches (use ``DataLoader(stream, batch_size=None)``, which
+:class:`StreamLoader` does), so a batch is exactly one block of positions even when samples
+of a corrupt shard are skipped. The main process tells the stream what it consumed
+(:meth:`ShardStream.advance`, called by :class:`StreamLoader`), which is all the state a
+checkpoint needs: epoch, position and the epoch's shard list.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from cnsdata.errors import ShardError, UserError
+from cnsdata.shards import iter_raw_groups
+
+from .augment import AugmentConfig, sample_rng
+from .decode import decode_sample
+from .order import EpochPlan, apportion, epoch_end, local_to_global, rank_length, slot_blocks
+from .snapshot import Snapshot, take_snapshot
+
+STATE_FORMAT = "cnstrain.loader/1"
+SPLITS = ("train", "val", "test")
+
+
+@dataclass(frozen=True)
+class LoaderConfig:
+    """What the loader reads and how it orders, cuts and transforms it."""
+
+    datasets: tuple[str, ...]
+    """Dataset directories (each holding a ``dataset.json``), e.g. offline then DAgger data."""
+    weights: tuple[float, ...] | None = None
+    """Share of each dataset in an epoch. None: proportional to their sizes (every sample
+    exactly once). Otherwise source s contributes ``round(w_s / sum(w) * epoch_samples)``
+    samples: a random subset (whole shards, the last one cut) when that is fewer than it
+    holds, full passes plus such a subset when more (samples then repeat within the epoch,
+    with different augmentations). Empty datasets get no share."""
+    epoch_samples: int | None = None
+    """Samples per epoch over all ranks; None: the sum of the datasets' sizes. Smaller
+    epochs also mean more frequent re-scans of live manifests."""
+    batch_size: int = 32
+    """Samples per batch (per rank)."""
+    image_size: tuple[int, int] | None = None
+    """Output (height, width) in pixels; None keeps the stored resolution. K is rescaled."""
+    seed: int = 0
+    """Seed of the order and of the augmentations."""
+    shuffle: bool = True
+    """Permute shards and samples each epoch; False keeps manifest and file order."""
+    window_shards: int = 4
+    """Shards shuffled together (the shuffle buffer, in shards)."""
+    augment: AugmentConfig | None = None
+    """Photometric augmentations (None: off, the default and what validation uses)."""
+    skip_corrupt: bool = False
+    """False: a corrupt shard raises ShardError naming it. True: warn once, skip its
+    samples, count them in :attr:`StreamLoader.stats`."""
+    validate_crcs: bool = True
+    """Check the MCAP chunk CRCs while reading (catches flipped bits)."""
+    drop_last: bool = False
+    """Drop a rank's last batch of an epoch when it is shorter than ``batch_size``."""
+
+    def __post_init__(self):
+        if not self.datasets:
+            raise ValueError("loader.datasets must name at least one dataset directory")
+        if self.weights is not None:
+            if len(self.weights) != len(self.datasets):
+                raise ValueError(f"loader.weights has {len(self.weights)} entries for {len(self.datasets)} datasets")
+            if any(w < 0 for w in self.weights) or sum(self.weights) <= 0:
+                raise ValueError(f"loader.weights must be >= 0 with a positive sum, got {self.weights}")
+        if self.epoch_samples is not None and self.epoch_samples < 1:
+            raise ValueError(f"loader.epoch_samples must be >= 1, got {self.epoch_samples}")
+        if self.batch_size < 1:
+            raise ValueError(f"loader.batch_size must be >= 1, got {self.batch_size}")
+        if self.window_shards < 1:
+            raise ValueError(f"loader.window_shards must be >= 1, got {self.window_shards}")
+        if self.image_size is not None and (len(self.image_size) != 2 or min(self.image_size) < 1):
+            raise ValueError(f"loader.image_size must be (height, width) in pixels, got {self.image_size}")
+
+    def for_validation(self) -> "LoaderConfig":
+        """The same data in file order, without augmentation."""
+        return dataclasses.replace(self, shuffle=False, augment=None)
+
+
+def _dist_rank_world() -> tuple[int, int]:
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return 0, 1
+
+
+class ShardStream(IterableDataset):
+    """Batches of one split of one or more datasets, for one rank.
+
+    Iterating yields the rest of the current epoch (from :attr:`position`); the main process
+    calls :meth:`advance` with each batch it takes, which moves the position and, after the
+    epoch's last batch, starts the next epoch with a fresh snapshot of the manifests.
+    Each yielded batch is a dict:
+
+    ==================  ===============================  ===================================
+    key                 type                             content
+    ==================  ===============================  ===================================
+    current, desired    uint8 tensor [b, 3, H, W]        RGB images
+    K                   float32 tensor [b, 3, 3]         intrinsics at the output resolution
+    d_star              float32 tensor [b]               scene scale (metres)
+    label               float32 tensor [b, 6]            normalised PBVS velocity [nu; omega]
+    index               int64 tensor [b]                 sample index in its dataset
+    source              int64 tensor [b]                 dataset index in ``datasets``
+    position            int64 tensor [b]                 global position in the epoch
+    sample_id, split    list[str]                        as stored
+    epoch               int                              epoch of the batch
+    block               tuple[int, int]                  local [begin, end) positions covered
+    skipped             int                              positions of the block skipped (corrupt)
+    corrupt             list[str]                        corrupt shards first met (skip mode)
+    ==================  ===============================  ===================================
+    """
+
+    def __init__(self, config: LoaderConfig, split: str | None = "train", rank: int | None = None, world_size: int | None = None):
+        super().__init__()
+        if split is not None and split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS} or None, got {split!r}")
+        r, w = _dist_rank_world()
+        self.config, self.split = config, split
+        self.rank = r if rank is None else int(rank)
+        self.world_size = w if world_size is None else int(world_size)
+        if not 0 <= self.rank < self.world_size:
+            raise ValueError(f"rank {self.rank} is not in [0, {self.world_size})")
+        self.roots = [Path(d) for d in config.datasets]
+        self.epoch = 0
+        self.position = 0  # local: samples of this rank consumed in the current epoch
+        self.stats = {"corrupt_shards": 0, "skipped_samples": 0}
+        self._corrupt_seen: set[str] = set()
+        self._set_snapshot(self._take())
+
+    # ------------------------------------------------------------------- epoch bookkeeping
+
+    def _take(self, only=None) -> Snapshot:
+        c = self.config
+        return take_snapshot(self.roots, self.split, c.validate_crcs, c.skip_corrupt, only)
+
+    def _set_snapshot(self, snap: Snapshot) -> None:
+        self.snapshot = snap
+        for refs in snap.shards:  # corrupt shards found while indexing splits: left out of the epoch
+            for r in refs:
+                if str(r.path) in snap.corrupt:
+                    self._note_corrupt(str(r.path), snap.corrupt[str(r.path)])
+                    self.stats["skipped_samples"] += r.samples
+        self._plan_cache: EpochPlan | None = None
+        if self.epoch_length() == 0:
+            what = "samples" if self.split is None else f"{self.split} samples"
+            raise UserError(f"the datasets hold no {what}", ", ".join(map(str, self.roots)))
+
+    def _note_corrupt(self, path: str, reason: str) -> None:
+        if path not in self._corrupt_seen:
+            self._corrupt_seen.add(path)
+            self.stats["corrupt_shards"] += 1
+            warnings.warn(f"skipping corrupt shard: {reason}", RuntimeWarning, stacklevel=3)
+
+    def quotas(self) -> np.ndarray:
+        """Samples each source contributes to the current epoch (over all ranks)."""
+        sizes = self.snapshot.sizes()
+        total = int(self.config.epoch_samples or sizes.sum())
+        w = sizes.astype(np.float64) if self.config.weights is None else np.asarray(self.config.weights, dtype=np.float64)
+        return apportion(total, np.where(sizes > 0, w, 0.0))
+
+    def plan(self) -> EpochPlan:
+        """The global sequence of the current epoch."""
+        if self._plan_cache is None or self._plan_cache.epoch != self.epoch:
+            c = self.config
+            offsets = [[r.offsets for r in refs] for refs in self.snapshot.shards]
+            self._plan_cache = EpochPlan(offsets, self.quotas(), c.seed, self.epoch, c.window_shards, c.shuffle)
+        return self._plan_cache
+
+    def epoch_length(self) -> int:
+        """Samples of this rank in the current epoch."""
+        return rank_length(int(self.quotas().sum()), self.world_size)
+
+    def _end(self) -> int:
+        return epoch_end(self.epoch_length(), self.config.batch_size, self.config.drop_last)
+
+    def batches_left(self) -> int:
+        """Batches of the current epoch not yet consumed."""
+        B = self.config.batch_size
+        return len(slot_blocks(self.position, self._end(), B, 0, 1))
+
+    def advance(self, batch: dict) -> None:
+        """Record that the main process took ``batch``; the epoch rolls over after its last."""
+        begin, end = batch["block"]
+        if batch["epoch"] != self.epoch or begin != self.position:
+            raise RuntimeError(
+                f"loader out of step: got epoch {batch['epoch']} block {begin}-{end}, expected epoch "
+                f"{self.epoch} from position {self.position} (persistent_workers must be off, and every "
+                "batch must be passed to advance in order)"
+            )
+        for reason in batch["corrupt"]:
+            self._note_corrupt(reason.split(": ", 1)[0], reason)
+        self.stats["skipped_samples"] += int(batch["skipped"])
+        self.position = end
+        if self.position >= self._end():
+            self.next_epoch()
+
+    def next_epoch(self) -> None:
+        """Start the next epoch now, re-reading the manifests (new shards join here)."""
+        self.epoch += 1
+        self.position = 0
+        self._set_snapshot(self._take())
+
+    def state_dict(self) -> dict:
+        """Small and JSON-able (loads with ``torch.load(weights_only=True)``)."""
+        c = self.config
+        return {
+            "format": STATE_FORMAT,
+            "seed": c.seed,
+            "split": self.split,
+            "datasets": [str(r) for r in self.roots],
+            "epoch": self.epoch,
+            "position": self.position * self.world_size,  # global samples consumed
+            "world_size": self.world_size,
+            "shards": self.snapshot.describe(),
+            "stats": dict(self.stats),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continue exactly where ``state`` was taken: same epoch, same shard list, next sample."""
+        if state.get("format") != STATE_FORMAT:
+            raise UserError(f"loader state has format {state.get('format')!r}, expected {STATE_FORMAT!r}")
+        mine = {"seed": self.config.seed, "split": self.split, "datasets": [str(r) for r in self.roots]}
+        for key, value in mine.items():
+            if state[key] != value:
+                raise UserError(f"loader state was saved with {key} = {state[key]!r}, this run has {value!r}")
+        if state["position"] % self.world_size:
+            raise UserError(
+                f"loader state at global position {state['position']} cannot be split over {self.world_size} ranks"
+            )
+        self.epoch = int(state["epoch"])
+        self.position = int(state["position"]) // self.world_size
+        self._set_snapshot(self._take(only=state["shards"]))
+        self.stats = dict(state.get("stats", self.stats))
+        if self.position >= self._end():
+            self.next_epoch()
+
+    # ------------------------------------------------------------------------- iteration
+
+    def __iter__(self) -> Iterator[dict]:
+        info = get_worker_info()
+        worker, workers = (0, 1) if info is None else (info.id, info.num_workers)
+        epoch, start, end = self.epoch, self.position, self._end()
+        blocks = slot_blocks(start, end, self.config.batch_size, worker, workers)
+        reader = _SlotReader(self, self.plan(), epoch, blocks)
+        for begin, stop in blocks:
+            yield reader.batch(begin, stop)
+
+
+class _SlotReader:
+    """Reads the samples of one worker's blocks, a window of shards at a time.
+
+    A window's samples of this worker are read (undecoded) in one sequential pass over each
+    of its shards, held until their blocks are emitted, then released: memory is a window
+    or two of compressed payloads, whatever the dataset's size.
+    """
+
+    def __init__(self, stream: ShardStream, plan: EpochPlan, epoch: int, blocks: list[tuple[int, int]]):
+        self.s, self.plan, self.epoch = stream, plan, epoch
+        self.cfg = stream.config
+        R, r = stream.world_size, stream.rank
+        local = np.concatenate([np.arange(a, b) for a, b in blocks]) if blocks else np.zeros(0, np.int64)
+        self.mine = local_to_global(local, r, R)  # increasing global positions of this worker
+        self.mine_windows = plan.window_of(self.mine)
+        self.loaded: dict[int, dict[int, tuple | None]] = {}  # window -> global position -> payloads
+        self.new_corrupt: list[str] = []
+        self.seen = set(stream._corrupt_seen)  # a copy: the main process counts via advance()
+        self.size = self.cfg.image_size
+
+    def _load(self, w: int) -> None:
+        positions = self.mine[self.mine_windows == w]
+        units, offs = self.plan.locate(positions)
+        got: dict[int, tuple | None] = {}
+        for u in np.unique(units):
+            unit = self.plan.units[u]
+            ref = self.s.snapshot.shards[unit.source][unit.shard]
+            want = {int(o): int(p) for o, p in zip(offs[units == u], positions[units == u])}
+            try:
+                found = self._read(ref, want)
+            except ShardError as exc:
+                if not self.cfg.skip_corrupt:
+                    raise
+                if str(ref.path) not in self.seen:
+                    self.seen.add(str(ref.path))
+                    self.new_corrupt.append(f"{ref.path}: {str(exc).split(': ', 1)[-1]}")
+                found = {p: None for p in want.values()}
+            for p, payload in found.items():
+                got[p] = None if payload is None else (unit,) + payload
+        self.loaded[w] = got
+
+    def _read(self, ref, want: dict[int, int]) -> dict[int, tuple]:
+        found = {}
+        n = 0
+        for n, (rec, msgs, _tfs) in enumerate(iter_raw_groups(ref.path, self.cfg.validate_crcs), start=1):
+            p = want.get(n - 1)
+            if p is not None:
+                try:
+                    found[p] = (rec, (msgs["/current/image"], msgs["/desired/image"]))
+                except KeyError as exc:
+                    raise ShardError(f"sample {rec.get('index')}: no {exc.args[0]} message", ref.path) from None
+        if n != ref.samples:
+            raise ShardError(f"holds {n} samples but the manifest lists {ref.samples}", ref.path)
+        return found
+
+    def batch(self, begin: int, stop: int) -> dict:
+        s, cfg = self.s, self.cfg
+        positions = local_to_global(np.arange(begin, stop), s.rank, s.world_size)
+        wins = self.plan.window_of(positions)
+        for w in list(self.loaded):
+            if w < wins[0]:
+                del self.loaded[w]
+        for w in np.unique(wins):
+            if int(w) not in self.loaded:
+                self._load(int(w))
+        items = [(int(p), self.loaded[int(w)][int(p)]) for p, w in zip(positions, wins)]
+        present = [(p, it) for p, it in items if it is not None]
+        if not present:
+            return self._emit([], [], begin, stop)
+        if self.size is not None:
+            H, W = self.size
+        else:
+            K0 = present[0][1][1]["K"]
+            H, W = int(K0["height"]), int(K0["width"])
+        n = len(present)
+        cur = np.empty((n, 3, H, W), np.uint8)
+        des = np.empty((n, 3, H, W), np.uint8)
+        for i, (p, (unit, rec, payloads)) in enumerate(present):
+            k = rec["K"]
+            if self.size is None and (int(k["height"]), int(k["width"])) != (H, W):
+                raise UserError(
+                    "images of different sizes meet in one batch; set the loader's image_size",
+                    s.snapshot.shards[unit.source][unit.shard].path,
+                )
+            rng = None
+            if cfg.augment is not None:
+                rng = sample_rng(cfg.seed, self.epoch, unit.source, rec["index"], unit.occurrence)
+            path = s.snapshot.shards[unit.source][unit.shard].path
+            K = decode_sample(rec, payloads, self.size, cfg.augment, rng, cur[i], des[i], path)
+            present[i] = (p, (unit, rec, K))
+        return self._emit(present, [cur, des], begin, stop)
+
+    def _emit(self, present, images, begin, stop) -> dict:
+        n = len(present)
+        recs = [it[1] for _p, it in present]
+        if images:
+            cur, des = (torch.from_numpy(a) for a in images)
+        else:
+            H, W = self.size or (0, 0)
+            cur = des = torch.zeros((0, 3, H, W), dtype=torch.uint8)
+        corrupt, self.new_corrupt = self.new_corrupt, []
+        return {
+            "current": cur,
+            "desired": des,
+            "K": torch.from_numpy(np.stack([it[2].K for _p, it in present]).astype(np.float32)) if n else torch.zeros((0, 3, 3)),
+            "d_star": torch.tensor([r["d_star"] for r in recs], dtype=torch.float32),
+            "label": torch.tensor([r["label"] for r in recs], dtype=torch.float32).reshape(n, 6),
+            "index": torch.tensor([r["index"] for r in recs], dtype=torch.int64),
+            "source": torch.tensor([it[0].source for _p, it in present], dtype=torch.int64),
+            "position": torch.tensor([p for p, _it in present], dtype=torch.int64),
+            "sample_id": [r["sample_id"] for r in recs],
+            "split": [r["split"] for r in recs],
+            "epoch": self.epoch,
+            "block": (begin, stop),
+            "skipped": (stop - begin) - n,
+            "corrupt": corrupt,
+        }
+
+
+class StreamLoader:
+    """A DataLoader over a :class:`ShardStream` that keeps the stream's state in step.
+
+    ``for batch in loader`` runs the rest of the current epoch; each batch is counted as
+    consumed when it is handed out, so :meth:`state_dict` taken after processing a batch
+    resumes with the next one. A fresh DataLoader (and fresh workers, carrying the new
+    epoch's snapshot) is made per epoch; workers are never persistent.
+    """
+
+    def __init__(self, stream: ShardStream, num_workers: int = 0, pin_memory: bool = False, prefetch_factor: int | None = None):
+        self.stream = stream
+        self.num_workers = int(num_workers)
+        self.pin_memory = pin_memory
+        self.prefetch_factor = prefetch_factor
+
+    def __len__(self) -> int:
+        return self.stream.batches_left()
+
+    def __iter__(self) -> Iterator[dict]:
+        kw = {}
+        if self.num_workers > 0 and self.prefetch_factor is not None:
+            kw["prefetch_factor"] = self.prefetch_factor
+        dl = DataLoader(
+            self.stream,
+            batch_size=None,
+            num_workers=self.num_workers,
+            pin_memory=self.pin_memory,
+            persistent_workers=False,
+            **kw,
+        )
+        try:
+            for batch in dl:
+                self.stream.advance(batch)
+                yield batch
+        except UserError as exc:
+            raise _one_line(exc) from None
+
+    @property
+    def epoch(self) -> int:
+        return self.stream.epoch
+
+    @property
+    def stats(self) -> dict:
+        """Training metrics: ``corrupt_shards`` and ``skipped_samples`` so far (skip mode)."""
+        return dict(self.stream.stats, epoch=self.stream.epoch)
+
+    def state_dict(self) -> dict:
+        return self.stream.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.stream.load_state_dict(state)
+
+
+def _one_line(exc: UserError) -> UserError:
+    """A UserError re-raised by the DataLoader from a worker carries the worker's traceback
+    in its message; keep the original one line."""
+    text = str(exc)
+    if "\n" not in text:
+        return exc
+    prefix = f"{type(exc).__module__}.{type(exc).__name__}: "
+    lines = [ln for ln in text.splitlines() if ln.startswith(prefix)]
+    return type(exc)(lines[-1][len(prefix):] if lines else text.splitlines()[-1])
+
+
+def train_val_loaders(
+    config: LoaderConfig, num_workers: int = 0, rank: int | None = None, world_size: int | None = None
+) -> tuple[StreamLoader, StreamLoader]:
+    """The training stream (split "train", shuffled, augmented as configured) and the
+    validation stream (split "val", file order, no augmentation)."""
+    train = StreamLoader(ShardStream(config, "train", rank, world_size), num_workers)
+    val = StreamLoader(ShardStream(config.for_validation(), "val", rank, world_size), num_workers)
+    return train, val
