@@ -1,0 +1,124 @@
+"""Checkpoints of a training run: complete or absent, never half-written.
+
+``RUN/checkpoints/step-00000100/`` holds ``model.safetensors`` (weights + model config),
+``optimizer.pt``, ``scaler.pt`` (fp16 only), ``rng.pt``, and ``trainer.json`` (step, loader
+position, best validation loss, the resolved recipe). It is written as a temporary folder,
+fsynced, marked ``COMPLETE`` last, and renamed into place; only folders with the marker count.
+The last ``keep_last`` and the best (lowest validation loss) are kept. Every ``.pt`` file holds
+tensors and plain containers only and loads with ``torch.load(weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import torch
+
+from cnsdata.errors import UserError
+
+MARKER = "COMPLETE"
+PREFIX = "step-"
+
+
+def checkpoint_dir(run_dir: str | Path) -> Path:
+    return Path(run_dir) / "checkpoints"
+
+
+def step_of(path: Path) -> int:
+    return int(path.name[len(PREFIX):])
+
+
+def complete_checkpoints(run_dir: str | Path) -> list[Path]:
+    """Complete checkpoints, oldest first."""
+    d = checkpoint_dir(run_dir)
+    if not d.is_dir():
+        return []
+    found = [p for p in d.iterdir() if p.is_dir() and p.name.startswith(PREFIX) and p.name[len(PREFIX):].isdigit() and (p / MARKER).is_file()]
+    return sorted(found, key=step_of)
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    found = complete_checkpoints(run_dir)
+    return found[-1] if found else None
+
+
+def _fsync_tree(path: Path) -> None:
+    for p in path.iterdir():
+        with open(p, "rb") as f:
+            os.fsync(f.fileno())
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def rng_state() -> dict:
+    state = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def save_checkpoint(run_dir: str | Path, step: int, model, optimizer, scaler, trainer_state: dict) -> Path:
+    """Write checkpoint ``step`` atomically; returns its folder."""
+    from .model import save_model
+
+    d = checkpoint_dir(run_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    final = d / f"{PREFIX}{step:08d}"
+    tmp = d / f".tmp-{PREFIX}{step:08d}-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    save_model(model, tmp / "model.safetensors")
+    torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
+    if scaler is not None and scaler.is_enabled():
+        torch.save(scaler.state_dict(), tmp / "scaler.pt")
+    torch.save(rng_state(), tmp / "rng.pt")
+    (tmp / "trainer.json").write_text(json.dumps(trainer_state, indent=1, sort_keys=True))
+    (tmp / MARKER).write_text(f"{step}\n")
+    _fsync_tree(tmp)
+    if final.exists():  # an earlier, superseded write of the same step
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    return final
+
+
+def load_checkpoint(path: Path, model, optimizer, scaler) -> dict:
+    """Restore model, optimiser, scaler and RNG states in place; returns trainer.json."""
+    from safetensors.torch import load_file
+
+    if not (path / MARKER).is_file():
+        raise UserError("checkpoint is incomplete (no COMPLETE marker)", path)
+    try:
+        state = load_file(str(path / "model.safetensors"))
+        model.load_state_dict(state)
+        optimizer.load_state_dict(torch.load(path / "optimizer.pt", weights_only=True))
+        if scaler is not None and scaler.is_enabled() and (path / "scaler.pt").is_file():
+            scaler.load_state_dict(torch.load(path / "scaler.pt", weights_only=True))
+        set_rng_state(torch.load(path / "rng.pt", weights_only=True))
+        return json.loads((path / "trainer.json").read_text())
+    except (OSError, RuntimeError, ValueError, KeyError) as exc:
+        raise UserError(f"checkpoint does not load ({type(exc).__name__}: {str(exc).splitlines()[0]})", path) from None
+
+
+def prune(run_dir: str | Path, keep_last: int, best_step: int | None) -> None:
+    """Delete complete checkpoints beyond the last ``keep_last`` (never the best), and stale
+    temporary folders left by a kill during writing."""
+    d = checkpoint_dir(run_dir)
+    found = complete_checkpoints(run_dir)
+    for p in found[:-keep_last] if keep_last else found:
+        if best_step is None or step_of(p) != best_step:
+            shutil.rmtree(p, ignore_errors=True)
+    for p in d.glob(".tmp-*"):
+        shutil.rmtree(p, ignore_errors=True)

@@ -1,0 +1,211 @@
+"""Training recipes: one TOML file fully determines a run (``cnstrain fit RECIPE``).
+
+Tables: ``[data]`` with ``[[data.sources]]``, ``[model]`` (cnstrain.model.ModelConfig),
+``[optim]``, ``[schedule]``, ``[train]``, ``[dagger]``. ``extends = "other.toml"`` (relative to
+the file) inherits another recipe, table by table; ``--set key.path=value`` overrides from the
+command line. Unknown keys, wrong types and out-of-range values are errors naming the key and
+the file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from cnsdata.config import apply_override, deep_merge, from_dict, parse_override, read_toml, recipe_hash, to_dict
+from cnsdata.errors import ConfigError
+
+from .model.config import ModelConfig
+
+MAX_EXTENDS = 8
+
+
+@dataclass(frozen=True)
+class DataSource:
+    """One dataset directory (holding dataset.json) and its share of each epoch."""
+
+    path: str
+    """Dataset directory, relative to the working directory (or absolute)."""
+    weight: float = 1.0
+    """Mixing weight: the share of an epoch's samples drawn from this source."""
+    live: bool = False
+    """Re-read the manifest while training (a DAgger dataset that grows)."""
+
+    def __post_init__(self):
+        if not self.path:
+            raise ValueError("data.sources: path must not be empty")
+        if not self.weight > 0:
+            raise ValueError(f"data.sources: weight must be positive, got {self.weight}")
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    sources: tuple[DataSource, ...] = ()
+    """The training data; validation uses the val split of the same sources."""
+    workers: int = 0
+    """DataLoader worker processes (0: load in the training process)."""
+    augment: bool = True
+    """Colour jitter, noise and blur on training samples (seeded per sample; never on val)."""
+    rescan_every: int = 0
+    """Re-read live manifests every this many steps (0: at epoch boundaries only)."""
+    skip_corrupt: bool = False
+    """Skip corrupt shards with a warning and a counter instead of stopping."""
+
+    def __post_init__(self):
+        if not self.sources:
+            raise ValueError("data.sources: at least one [[data.sources]] table is needed")
+        if not 0 <= self.workers <= 64:
+            raise ValueError(f"data.workers must be in [0, 64], got {self.workers}")
+        if self.rescan_every < 0:
+            raise ValueError(f"data.rescan_every must be >= 0, got {self.rescan_every}")
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """AdamW with decoupled weight decay, and gradient clipping."""
+
+    lr: float = 3e-4
+    weight_decay: float = 0.05
+    beta1: float = 0.9
+    beta2: float = 0.95
+    eps: float = 1e-8
+    grad_clip: float = 1.0
+    """Clip the global gradient norm to this (0: no clipping)."""
+
+    def __post_init__(self):
+        if not 0 < self.lr < 1:
+            raise ValueError(f"optim.lr must be in (0, 1), got {self.lr}")
+        if not 0 <= self.weight_decay < 1:
+            raise ValueError(f"optim.weight_decay must be in [0, 1), got {self.weight_decay}")
+        if not (0 <= self.beta1 < 1 and 0 <= self.beta2 < 1):
+            raise ValueError("optim.beta1 and optim.beta2 must be in [0, 1)")
+        if self.grad_clip < 0:
+            raise ValueError(f"optim.grad_clip must be >= 0, got {self.grad_clip}")
+
+
+@dataclass(frozen=True)
+class ScheduleConfig:
+    """Linear warm-up, then cosine decay to ``min_lr_ratio * lr``: a pure function of the step."""
+
+    warmup_steps: int = 100
+    min_lr_ratio: float = 0.05
+
+    def __post_init__(self):
+        if self.warmup_steps < 0:
+            raise ValueError(f"schedule.warmup_steps must be >= 0, got {self.warmup_steps}")
+        if not 0 <= self.min_lr_ratio <= 1:
+            raise ValueError(f"schedule.min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 1000
+    """Optimiser steps."""
+    batch_size: int = 16
+    """Samples per micro-batch (per process under DDP)."""
+    grad_accum: int = 1
+    """Micro-batches per optimiser step."""
+    amp: Literal["off", "bf16", "fp16"] = "off"
+    """Mixed precision: bf16 autocast (CPU or GPU), fp16 autocast with a grad scaler (CUDA only)."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    seed: int = 0
+    """Seeds the weights' initialisation and the data order."""
+    log_every: int = 10
+    val_every: int = 100
+    """Validation loss on the val split every this many steps (0: never)."""
+    val_batches: int = 8
+    checkpoint_every: int = 100
+    keep_last: int = 3
+    """Complete checkpoints kept besides the best one."""
+    threads: int = 0
+    """torch intra-op threads (0: torch's default). Bit-exact resumption needs the same value."""
+
+    def __post_init__(self):
+        for name in ("steps", "batch_size", "grad_accum", "log_every", "checkpoint_every", "keep_last", "val_batches"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"train.{name} must be at least 1, got {getattr(self, name)}")
+        if self.val_every < 0 or self.seed < 0 or self.threads < 0:
+            raise ValueError("train.val_every, train.seed and train.threads must be >= 0")
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    """Collector processes started beside the trainer (the paper's second sampling process)."""
+
+    enabled: bool = False
+    out: str = ""
+    """DAgger dataset directory (also list it in [[data.sources]] with live = true)."""
+    recipe: str = ""
+    """Data recipe the episodes are drawn from (scenes, poses, camera)."""
+    workers: int = 1
+    episodes: int = 0
+    """Episodes per collector before it stops (0: until the trainer ends)."""
+
+    def __post_init__(self):
+        if self.enabled and not (self.out and self.recipe):
+            raise ValueError("dagger: enabled needs out and recipe")
+        if self.workers < 1:
+            raise ValueError(f"dagger.workers must be at least 1, got {self.workers}")
+
+
+@dataclass(frozen=True)
+class TrainRecipe:
+    name: str = "run"
+    data: DataConfig = field(default_factory=lambda: DataConfig(sources=(DataSource("data/tiny"),)))
+    model: ModelConfig = field(default_factory=ModelConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    dagger: DaggerConfig = field(default_factory=DaggerConfig)
+
+    def __post_init__(self):
+        if self.schedule.warmup_steps > self.train.steps:
+            raise ValueError(f"schedule.warmup_steps ({self.schedule.warmup_steps}) exceeds train.steps ({self.train.steps})")
+
+    @property
+    def hash(self) -> str:
+        return recipe_hash(self)
+
+    def to_dict(self) -> dict:
+        return to_dict(self)
+
+
+def _read_with_extends(path: Path, depth: int = 0) -> dict:
+    data = read_toml(path)
+    parent = data.pop("extends", None)
+    if parent is None:
+        return data
+    if not isinstance(parent, str):
+        raise ConfigError("key 'extends': expected a path string", path)
+    if depth >= MAX_EXTENDS:
+        raise ConfigError(f"'extends' nests deeper than {MAX_EXTENDS} (a cycle?)", path)
+    parent_path = (path.parent / parent).resolve()
+    if not parent_path.is_file():
+        raise ConfigError(f"extends {parent!r}: no such recipe file", path)
+    return deep_merge(_read_with_extends(parent_path, depth + 1), data)
+
+
+def load_train_recipe(path: str | Path, overrides: list[str] = ()) -> TrainRecipe:
+    """Read a training recipe, following ``extends`` and applying ``key.path=value`` overrides."""
+    path = Path(path)
+    data = _read_with_extends(path)
+    for text in overrides:
+        apply_override(data, *parse_override(text))
+    return from_dict(TrainRecipe, data, path)
+
+
+def recipe_from_dict(d: dict, source: str = "recipe.json") -> TrainRecipe:
+    return from_dict(TrainRecipe, d, source)
+
+
+def recipe_differences(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two recipe dicts."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += recipe_differences(va, vb, f"{prefix}{k}.")
+        elif va != vb:
+            out.append(f"{prefix}{k}")
+    return out
