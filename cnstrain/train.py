@@ -1,0 +1,348 @@
+"""``cnstrain fit RECIPE``: recipe-driven, resumable, mixed-precision training.
+
+The loop, per optimiser step: learning rate from the step (warm-up then cosine), ``grad_accum``
+micro-batches through the network under autocast, the loss (L1 on the log-norm, 1 - cos on the
+direction), unscale (fp16), clip, step. Every ``val_every`` steps the validation loss on the val
+split; every ``checkpoint_every`` steps a complete checkpoint (cnstrain.checkpoint) holding
+everything needed to continue bit for bit: weights, optimiser, grad scaler, RNG states, step and
+the loader's position.
+
+Running the same command on an existing run directory resumes from its latest complete
+checkpoint; a different recipe is refused with the differing keys listed.
+
+Under ``torchrun`` (WORLD_SIZE > 1) it trains with DistributedDataParallel (gloo on the CPU,
+nccl on GPUs); each rank reads its own part of the data; rank 0 writes checkpoints and logs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from cnsdata.errors import UserError
+
+from .checkpoint import latest_checkpoint, load_checkpoint, prune, save_checkpoint
+from .losses import servo_loss
+from .model import CNSNet
+from .recipe import TrainRecipe, load_train_recipe, recipe_differences, recipe_from_dict
+
+
+def lr_at(step: int, recipe: TrainRecipe) -> float:
+    """Learning rate of optimiser step ``step`` (0-based): linear warm-up, then cosine decay."""
+    base, s = recipe.optim.lr, recipe.schedule
+    if step < s.warmup_steps:
+        return base * (step + 1) / s.warmup_steps
+    span = max(1, recipe.train.steps - s.warmup_steps)
+    progress = min(1.0, (step - s.warmup_steps) / span)
+    return base * (s.min_lr_ratio + (1 - s.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+@dataclass
+class Dist:
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: torch.device) -> Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Dist()
+    import torch.distributed as tdist
+
+    if not tdist.is_initialized():
+        tdist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return Dist(tdist.get_rank(), tdist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def pick_device(recipe: TrainRecipe) -> torch.device:
+    want = recipe.train.device
+    if want == "cuda" or (want == "auto" and torch.cuda.is_available()):
+        if not torch.cuda.is_available():
+            raise UserError("train.device = 'cuda' but no CUDA device is available")
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+    return torch.device("cpu")
+
+
+def autocast_for(recipe: TrainRecipe, device: torch.device):
+    amp = recipe.train.amp
+    if amp == "off":
+        return contextlib.nullcontext()
+    if amp == "fp16" and device.type != "cuda":
+        raise UserError("train.amp = 'fp16' needs a CUDA device (use 'bf16' on the CPU)")
+    return torch.autocast(device.type, dtype=torch.bfloat16 if amp == "bf16" else torch.float16)
+
+
+def param_groups(model: torch.nn.Module, weight_decay: float):
+    """Decoupled weight decay on weight matrices and kernels; none on biases, norms, tokens."""
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            (decay if p.ndim >= 2 else no_decay).append(p)
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+class RunLog:
+    """metrics.jsonl + TensorBoard, rank 0 only; a resume cuts both back to the resumed step
+    so no curve is duplicated."""
+
+    def __init__(self, run_dir: Path, start_step: int, enabled: bool):
+        self.enabled = enabled
+        self.path = run_dir / "metrics.jsonl"
+        self.tb = None
+        if not enabled:
+            return
+        if self.path.exists():
+            kept = [ln for ln in self.path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= start_step]
+            tmp = self.path.with_suffix(".jsonl.tmp")
+            tmp.write_text("".join(ln + "\n" for ln in kept))
+            os.replace(tmp, self.path)
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(run_dir / "tensorboard"), purge_step=start_step + 1)
+        except ImportError:  # tensorboard is optional at run time
+            self.tb = None
+
+    def write(self, row: dict) -> None:
+        if not self.enabled:
+            return
+        with open(self.path, "a") as f:
+            f.write(json.dumps(row, sort_keys=True) + "\n")
+        if self.tb is not None:
+            for k, v in row.items():
+                if k != "step" and isinstance(v, (int, float)):
+                    self.tb.add_scalar(k, v, row["step"])
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+def read_metrics(run_dir: str | Path) -> list[dict]:
+    p = Path(run_dir) / "metrics.jsonl"
+    return [json.loads(ln) for ln in p.read_text().splitlines() if ln.strip()] if p.exists() else []
+
+
+def plot_losses(run_dir: Path) -> Path | None:
+    rows = read_metrics(run_dir)
+    train = [r for r in rows if "loss" in r]
+    val = [r for r in rows if "val_loss" in r]
+    if not train:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for ax, key in zip(axes, ("loss", "loss_norm", "loss_dir")):
+        ax.plot([r["step"] for r in train], [r[key] for r in train], label=f"train {key}", lw=1)
+        vkey = "val_" + key
+        if val and vkey in val[0]:
+            ax.plot([r["step"] for r in val], [r[vkey] for r in val], "o-", label=f"val {key}", ms=3)
+        ax.set_xlabel("step")
+        ax.set_title(key)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(run_dir.name)
+    fig.tight_layout()
+    out = run_dir / "plots" / "loss.png"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    return out
+
+
+def _check_recipe(run_dir: Path, recipe: TrainRecipe, main: bool) -> None:
+    path = run_dir / "recipe.json"
+    if path.exists():
+        started = json.loads(path.read_text())
+        diff = recipe_differences(started, recipe.to_dict())
+        if diff:
+            raise UserError(f"was started with a different recipe; differing keys: {', '.join(diff)}", run_dir)
+    elif main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(recipe.to_dict(), indent=1, sort_keys=True))
+        os.replace(tmp, path)
+
+
+def _to(batch: dict, device: torch.device) -> dict:
+    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+
+
+@torch.no_grad()
+def validation_loss(model, loader_factory, recipe: TrainRecipe, device) -> dict | None:
+    it = loader_factory()
+    if it is None:
+        return None
+    model.eval()
+    sums, n = {"val_loss": 0.0, "val_loss_norm": 0.0, "val_loss_dir": 0.0}, 0
+    with autocast_for(recipe, device):
+        for i, batch in enumerate(it):
+            if i >= recipe.train.val_batches:
+                break
+            b = _to(batch, device)
+            out = model(b["current"], b["desired"])
+            total, ln, ld = servo_loss(out, b["label"])
+            k = b["label"].shape[0]
+            sums["val_loss"] += float(total) * k
+            sums["val_loss_norm"] += float(ln) * k
+            sums["val_loss_dir"] += float(ld) * k
+            n += k
+    model.train()
+    return {k: v / n for k, v in sums.items()} if n else None
+
+
+def fit(recipe: TrainRecipe, run_dir: str | Path, progress: bool = True) -> dict:
+    """Train (or resume) ``recipe`` in ``run_dir``; returns a summary of the run."""
+    from .data_streams import Streams
+
+    run_dir = Path(run_dir)
+    t_cfg = recipe.train
+    if t_cfg.threads:
+        torch.set_num_threads(t_cfg.threads)
+    device = pick_device(recipe)
+    dist = init_distributed(device)
+    autocast_for(recipe, device)  # fail early on an impossible AMP mode
+    _check_recipe(run_dir, recipe, dist.main)
+
+    torch.manual_seed(t_cfg.seed)
+    model = CNSNet(recipe.model).to(device)
+    optimizer = torch.optim.AdamW(
+        param_groups(model, recipe.optim.weight_decay),
+        lr=recipe.optim.lr,
+        betas=(recipe.optim.beta1, recipe.optim.beta2),
+        eps=recipe.optim.eps,
+    )
+    # The scaler exists before a checkpoint is loaded, so its state can be restored.
+    scaler = torch.amp.GradScaler(device.type, enabled=t_cfg.amp == "fp16")
+    streams = Streams(recipe, dist.rank, dist.world_size)
+
+    step, best_val, best_step = 0, None, None
+    ckpt = latest_checkpoint(run_dir)
+    if ckpt is not None:
+        state = load_checkpoint(ckpt, model, optimizer, scaler)
+        step, best_val, best_step = state["step"], state.get("best_val"), state.get("best_step")
+        streams.load_state_dict(state["loader"])
+        if dist.main:
+            print(f"cnstrain fit: resuming {run_dir} from step {step} ({ckpt.name})")
+    if step >= t_cfg.steps:
+        if dist.main:
+            print(f"cnstrain fit: {run_dir} already reached step {step} of {t_cfg.steps}; nothing to do")
+        return {"run_dir": str(run_dir), "step": step, "best_val": best_val, "resumed": True}
+
+    net = model
+    if dist.world_size > 1:
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    log = RunLog(run_dir, step, dist.main)
+    from tqdm import tqdm
+
+    bar = tqdm(total=t_cfg.steps, initial=step, unit="step", desc=recipe.name, disable=not (progress and dist.main), dynamic_ncols=True)
+    train_iter = streams.train_iter()
+    params = model.trainable_parameters()
+    model.train()
+    t_window, samples_window = time.perf_counter(), 0
+    while step < t_cfg.steps:
+        lr = lr_at(step, recipe)
+        for g in optimizer.param_groups:
+            g["lr"] = lr
+        optimizer.zero_grad(set_to_none=True)
+        sums = torch.zeros(3, dtype=torch.float64)
+        for micro in range(t_cfg.grad_accum):
+            batch = _to(next(train_iter), device)
+            sync = micro == t_cfg.grad_accum - 1 or dist.world_size == 1
+            ctx = net.no_sync() if (not sync and hasattr(net, "no_sync")) else contextlib.nullcontext()
+            with ctx:
+                with autocast_for(recipe, device):
+                    out = net(batch["current"], batch["desired"])
+                total, ln, ld = servo_loss(out, batch["label"])
+                scaler.scale(total / t_cfg.grad_accum).backward()
+            sums += torch.tensor([float(total), float(ln), float(ld)], dtype=torch.float64) / t_cfg.grad_accum
+            samples_window += batch["label"].shape[0] * dist.world_size
+        scaler.unscale_(optimizer)
+        if recipe.optim.grad_clip > 0:
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, recipe.optim.grad_clip))
+        else:
+            grad_norm = float(torch.norm(torch.stack([p.grad.norm() for p in params if p.grad is not None])))
+        scaler.step(optimizer)
+        scaler.update()
+        step += 1
+        streams.consumed(t_cfg.grad_accum)
+        if dist.world_size > 1:
+            import torch.distributed as tdist
+
+            tdist.all_reduce(sums)
+            sums /= dist.world_size
+        if step % t_cfg.log_every == 0 or step == t_cfg.steps:
+            now = time.perf_counter()
+            row = {
+                "step": step,
+                "loss": float(sums[0]),
+                "loss_norm": float(sums[1]),
+                "loss_dir": float(sums[2]),
+                "lr": lr,
+                "grad_norm": grad_norm,
+                "samples_per_s": samples_window / max(now - t_window, 1e-9),
+                "epoch": streams.epoch,
+                "corrupt_shards_skipped": streams.corrupt_skipped,
+            }
+            if t_cfg.amp == "fp16":
+                row["grad_scale"] = float(scaler.get_scale())
+            log.write(row)
+            bar.set_postfix(loss=f"{row['loss']:.3f}", lr=f"{lr:.2e}")
+            t_window, samples_window = now, 0
+        if t_cfg.val_every and (step % t_cfg.val_every == 0 or step == t_cfg.steps):
+            val = validation_loss(model, streams.val_iter, recipe, device)
+            if val is not None:
+                log.write({"step": step, **val})
+                if best_val is None or val["val_loss"] < best_val:
+                    best_val, best_step = val["val_loss"], step
+        if step % t_cfg.checkpoint_every == 0 or step == t_cfg.steps:
+            if dist.main:
+                state = {
+                    "step": step,
+                    "loader": streams.state_dict(),
+                    "best_val": best_val,
+                    "best_step": best_step,
+                    "recipe": recipe.to_dict(),
+                }
+                save_checkpoint(run_dir, step, model, optimizer, scaler, state)
+                prune(run_dir, t_cfg.keep_last, best_step)
+            if dist.world_size > 1:
+                import torch.distributed as tdist
+
+                tdist.barrier()
+        bar.update(1)
+    bar.close()
+    log.close()
+    plot = plot_losses(run_dir) if dist.main else None
+    if dist.main:
+        print(f"cnstrain fit: {recipe.name} reached step {step}; run directory {run_dir}" + (f"; loss curves {plot}" if plot else ""))
+    return {"run_dir": str(run_dir), "step": step, "best_val": best_val, "best_step": best_step}
+
+
+def configure_parser(p) -> None:
+    p.add_argument("recipe", help="training recipe (TOML), e.g. recipes/train/tiny-P.toml")
+    p.add_argument("--run-dir", default=None, help="run directory (default runs/NAME); an existing one resumes")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a recipe value")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def run(args) -> int:
+    recipe = load_train_recipe(args.recipe, args.set)
+    run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / recipe.name
+    fit(recipe, run_dir, progress=not args.no_progress)
+    return 0
