@@ -4,8 +4,8 @@
 
 Prints one table; the figures and the machine go into docs/performance.md. Each scene is
 assembled from its own seed at the default recipe, loaded into the renderer and one visible
-pair is sampled and rendered (segmentation on, as the visibility check needs it). Hull
-loading is timed cold (first use of each mesh in the process) and is cached afterwards.
+pair is sampled and rendered (segmentation on, as the visibility check needs it). The table
+is the warm steady state (hulls and textures cached); the cold cost is printed first.
 """
 
 from __future__ import annotations
@@ -83,8 +83,13 @@ def main() -> None:
     args = ap.parse_args()
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"python {platform.python_version()}, engine {args.engine}, {args.scenes} scenes per size")
-    # Warm the process (first pybullet client, catalog load) outside the measurements.
+    # Warm the process (first pybullet client, catalog load) and the on-disk caches (convex
+    # hulls, procedural texture PNGs) with the same scenes at 64 px, so the table shows the
+    # steady state of a long run; the cold cost is printed on its own.
     bench(64, 2, args.engine, seed=10_000)
+    cold = bench(64, args.scenes, args.engine, args.seed)
+    print(f"cold caches (first use of each mesh and texture): assemble {cold['assemble_ms']:.1f} ms "
+          f"(hulls {cold['hulls_ms']:.1f}), load {cold['load_ms']:.1f} ms per scene")
     head = ("px", "frame ms", "rgb-only ms", "frames/pair", "tries/pair", "assemble ms", "(hulls", "settle)",
             "load ms", "sampler ms", "pose us", "pair ms", "non-render %")
     print(" | ".join(head))

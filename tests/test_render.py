@@ -163,3 +163,29 @@ def test_a_texture_shows_on_a_mesh_without_uvs():
             assert len(pix) > 200
             stds.append(pix.std(0).max())
     assert stds[0] < 2.0 and stds[1] > 20.0
+
+
+def test_contact_sheet_layout():
+    from cnsdata.contact_sheet import contact_sheet
+
+    a = np.zeros((40, 50, 3), np.uint8)
+    b = np.full((20, 25, 3), 200, np.uint8)  # resized to the first pair's height
+    sheet = contact_sheet([(a, b, "one"), (a, a, "two\nlines"), (b, b, "three")], columns=2, gap=4)
+    assert sheet.dtype == np.uint8 and sheet.ndim == 3
+    tile_w = 50 + 2 + 50
+    assert sheet.shape[1] == 2 * (tile_w + 4) + 4
+    assert np.array_equal(sheet[4:44, 4:54], a)  # first image placed as it is
+    with pytest.raises(ValueError):
+        contact_sheet([])
+
+
+def test_preview_command_writes_a_contact_sheet(tmp_path, capsys):
+    import cv2
+
+    from cnsdata.cli import main
+
+    out = tmp_path / "sheet.png"
+    assert main(["preview", "--out", str(out), "--pairs", "2", "--size", "64", "--mode", "illumination"]) == 0
+    img = cv2.imread(str(out))
+    assert img is not None and img.shape[1] > 2 * 64 and img.std() > 10
+    assert "2 pairs" in capsys.readouterr().out
