@@ -312,10 +312,11 @@ def inspect_mesh(path: Path, max_faces: int = MAX_FACES) -> tuple[dict | None, s
     radius = float(np.linalg.norm(v - center, axis=1).max())
     if not radius > 0.0 or radius > MAX_RADIUS:
         return None, f"absurd size: bounding radius {radius:g}"
-    textured = bool(
-        getattr(mesh.visual, "kind", None) == "texture"
-        and getattr(getattr(mesh.visual, "material", None), "image", None) is not None
-    ) or _mtl_has_texture(path)
+    material = getattr(mesh.visual, "material", None)
+    image = getattr(material, "image", None)
+    if image is None:  # glTF: a PBR material holds its image as the base colour texture
+        image = getattr(material, "baseColorTexture", None)
+    textured = bool(getattr(mesh.visual, "kind", None) == "texture" and image is not None) or _mtl_has_texture(path)
     stats = {
         "format": path.suffix.lower()[1:],
         "vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces)),

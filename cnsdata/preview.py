@@ -93,8 +93,10 @@ def run(args) -> int:
     if args.catalog:
         cfg = dataclasses.replace(cfg, catalog=args.catalog)
     items = render_pairs(args.pairs, args.seed, args.size, cfg, split=args.split, engine=args.engine)
+    from .render import ENGINES
+
     title = (f"cnsdata preview: mode {args.mode}, catalog {cfg.catalog}, split {args.split}, seed {args.seed}, "
-             f"{args.size}px, {items and 'pybullet-' + ('egl' if args.engine == 'egl' else 'tinyrenderer')}")
+             f"{args.size}px, {ENGINES[args.engine]}")
     contact_sheet([(it["cur"].rgb, it["des"].rgb, pair_caption(it)) for it in items], args.out,
                   columns=args.columns, labels=("current", "desired"), title=title)
     print(f"{args.out}: {len(items)} pairs")

@@ -136,7 +136,7 @@ def sample_visible_pair(renderer, spec, rng: np.random.Generator, cfg: PoseConfi
     ``rejections`` counts the redraws by reason (``center_out_of_view``, ``few_object_pixels``,
     ``blank_image``) plus ``tries``. Raises :class:`VisibilityError` after ``cfg.max_tries``.
     """
-    if renderer.spec is not spec:
+    if renderer.spec is not spec and renderer.spec != spec:
         raise ValueError("the renderer holds another scene: call renderer.load_scene(spec) first")
     rejections = {"center_out_of_view": 0, "few_object_pixels": 0, "blank_image": 0, "tries": 0}
     for _ in range(cfg.max_tries):

@@ -285,16 +285,20 @@ class SceneSpec:
 
 
 class _Physics:
-    """One pybullet DIRECT client per process for settling, reset before every scene."""
+    """One pybullet DIRECT client per process for settling, reset before every scene (a
+    forked worker makes its own instead of sharing its parent's)."""
 
     client: int | None = None
+    pid: int | None = None
 
     @classmethod
     def get(cls) -> int:
+        import os
+
         import pybullet as p
 
-        if cls.client is None or not p.isConnected(cls.client):
-            cls.client = p.connect(p.DIRECT)
+        if cls.client is None or cls.pid != os.getpid() or not p.isConnected(cls.client):
+            cls.client, cls.pid = p.connect(p.DIRECT), os.getpid()
         return cls.client
 
 

@@ -40,6 +40,13 @@ def mesh_folder(tmp_path):
     trimesh.creation.icosphere(subdivisions=2, radius=0.5).export(d / "ball.glb")
     trimesh.creation.cylinder(radius=0.1, height=0.4).export(d / "can.ply")
     trimesh.creation.cone(radius=0.2, height=0.3).export(d / "cone.stl")
+    from PIL import Image
+
+    painted = trimesh.creation.box()
+    painted.visual = trimesh.visual.TextureVisuals(
+        uv=np.random.default_rng(0).random((len(painted.vertices), 2)),
+        image=Image.fromarray(np.random.default_rng(1).integers(0, 255, (16, 16, 3), dtype=np.uint8)))
+    painted.export(d / "painted.glb")
     # Google Scanned Objects layout: NAME/meshes/model.obj, texture under materials/textures.
     gso = d / "Shoe_Red" / "meshes"
     gso.mkdir(parents=True)
@@ -72,7 +79,8 @@ def test_scan_keeps_good_meshes_and_reports_each_broken_one(mesh_folder):
     for path, word in BROKEN.items():
         assert word in reasons[path], (path, reasons[path])
     by_id = {e["id"]: e for e in catalog["entries"]}
-    assert set(by_id) == {"box", "ball", "can", "cone", "Shoe_Red"}
+    assert set(by_id) == {"box", "ball", "can", "cone", "painted", "Shoe_Red"}
+    assert by_id["painted"]["textured"] and not by_id["ball"]["textured"]
     assert by_id["Shoe_Red"]["path"] == "Shoe_Red/meshes/model.obj" and by_id["Shoe_Red"]["textured"]
     box = by_id["box"]
     assert (box["vertices"], box["faces"]) == (8, 12) and box["watertight"] and not box["textured"]
@@ -91,13 +99,17 @@ def test_scanned_catalog_loads_resolves_and_detects_tampering(mesh_folder, tmp_p
     out = write_catalog(catalog, tmp_path / "manifests" / "mine.json")
     assert not Path(json.loads(out.read_text())["root"]).is_absolute()  # portable manifest
     cat = load_catalog(out)
-    assert cat.name == "mine" and len(cat) == 5
+    assert cat.name == "mine" and len(cat) == 6
     assert cat.resolve(cat.get("box")) == str(mesh_folder / "box.obj")
     # Non-OBJ meshes are converted to an OBJ that loads back with the same geometry.
     obj = cat.render_path(cat.get("can"))
     assert obj.endswith(".obj")
     back = trimesh.load(obj, force="mesh")
     np.testing.assert_allclose(back.bounds, cat.get("can").bounds, atol=1e-6)
+    # A textured GLB keeps its texture through the conversion.
+    painted = Path(cat.render_path(cat.get("painted")))
+    assert any(p.suffix == ".png" for p in painted.parent.iterdir())
+    assert "map_Kd" in "".join(p.read_text() for p in painted.parent.glob("*.mtl"))
     with open(mesh_folder / "cone.stl", "ab") as f:
         f.write(b"\0")
     with pytest.raises(UserError, match="sha256"):
@@ -118,10 +130,10 @@ def test_scan_command_writes_manifest_and_names_broken_meshes(mesh_folder, tmp_p
     out = tmp_path / "m.json"
     assert main(["catalog", "scan", str(mesh_folder), "--out", str(out), "--name", "mine"]) == 0
     text = capsys.readouterr().out
-    assert "5 meshes" in text
+    assert "6 meshes" in text
     for path in BROKEN:
         assert f"left out {path}" in text
-    assert len(load_catalog(out)) == 5
+    assert len(load_catalog(out)) == 6
 
 
 def test_ids_follow_gso_and_omniobject3d_layouts():

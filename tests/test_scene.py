@@ -50,6 +50,17 @@ def test_same_seed_same_spec_and_pixels():
     assert np.array_equal(images[0], images[1]) and images[0].std() > 5
 
 
+def test_same_seed_same_spec_in_a_fresh_process():
+    import subprocess
+    import sys
+
+    code = ("import json, numpy as np; from cnsdata.scene import SceneConfig, assemble_scene; "
+            "print(json.dumps(assemble_scene(np.random.default_rng(3), 'pybullet_data', SceneConfig(), 1.0, "
+            "'train', 's3').to_dict()))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert json.loads(out.strip().splitlines()[-1]) == json.loads(json.dumps(_scene(3).to_dict()))
+
+
 def test_spec_round_trips_through_json():
     for cfg in (SceneConfig(), SceneConfig(illumination_change=True), SceneConfig(textureless=True)):
         spec = _scene(11, cfg)
