@@ -186,7 +186,9 @@ class Catalog:
         src = self.resolve(entry)
         if entry.format == "obj":
             return src
-        return _converted_obj(src, entry.sha256)
+        from .textures import cache_dir
+
+        return _converted_obj(src, entry.sha256, str(cache_dir()))
 
 
     def textured_render_path(self, entry: CatalogEntry) -> str:
@@ -194,7 +196,9 @@ class Catalog:
         it is textured, else a cached copy with box-projected UVs (:func:`box_uv_obj`)."""
         if entry.textured:
             return self.render_path(entry)
-        return box_uv_obj(self.render_path(entry), entry.sha256, entry.center, entry.radius)
+        from .textures import cache_dir
+
+        return box_uv_obj(self.render_path(entry), entry.sha256, entry.center, entry.radius, str(cache_dir()))
 
 
 UV_VERSION = 1
@@ -202,7 +206,7 @@ UV_VERSION = 1
 
 
 @lru_cache(maxsize=4096)
-def box_uv_obj(src: str, sha: str, center: tuple, radius: float) -> str:
+def box_uv_obj(src: str, sha: str, center: tuple, radius: float, cache: str) -> str:
     """Copy of an OBJ with per-face box-projected texture coordinates, cached by sha256.
 
     Each triangle is projected along the axis its normal is closest to; UVs are the other two
@@ -211,9 +215,9 @@ def box_uv_obj(src: str, sha: str, center: tuple, radius: float) -> str:
     """
     import trimesh
 
-    from .textures import atomic_write_bytes, cache_dir
+    from .textures import atomic_write_bytes
 
-    out = cache_dir() / "meshes" / f"{sha[:32]}-uv{UV_VERSION}.obj"
+    out = Path(cache) / "meshes" / f"{sha[:32]}-uv{UV_VERSION}.obj"
     if out.is_file():
         return str(out)
     mesh = trimesh.load(src, force="mesh")
@@ -232,15 +236,13 @@ def box_uv_obj(src: str, sha: str, center: tuple, radius: float) -> str:
 
 
 @lru_cache(maxsize=4096)
-def _converted_obj(src: str, sha: str) -> str:
-    """Convert a GLB/glTF/PLY/STL mesh to OBJ (+ MTL and texture) in the cache, atomically."""
+def _converted_obj(src: str, sha: str, cache: str) -> str:
+    """Convert a GLB/glTF/PLY/STL mesh to OBJ (+ MTL and texture) in ``cache``, atomically."""
     import tempfile
 
     import trimesh
 
-    from .textures import cache_dir
-
-    out_dir = cache_dir() / "meshes" / sha[:32]
+    out_dir = Path(cache) / "meshes" / sha[:32]
     out = out_dir / "model.obj"
     if out.is_file():
         return str(out)
