@@ -127,7 +127,7 @@ class ShardStream(IterableDataset):
     epoch               int                              epoch of the batch
     block               tuple[int, int]                  local [begin, end) positions covered
     skipped             int                              positions of the block skipped (corrupt)
-    corrupt             list[str]                        corrupt shards first met (skip mode)
+    corrupt             list[(str, str)]                 (shard path, reason) first met (skip mode)
     ==================  ===============================  ===================================
     """
 
@@ -156,20 +156,19 @@ class ShardStream(IterableDataset):
 
     def _set_snapshot(self, snap: Snapshot) -> None:
         self.snapshot = snap
-        for refs in snap.shards:  # corrupt shards found while indexing splits: left out of the epoch
-            for r in refs:
-                if str(r.path) in snap.corrupt:
-                    self._note_corrupt(str(r.path), snap.corrupt[str(r.path)])
-                    self.stats["skipped_samples"] += r.samples
+        for path, reason in snap.corrupt.items():  # found while indexing splits: left out of the epoch
+            self._note_corrupt(path, reason)
         self._plan_cache: EpochPlan | None = None
         if self.epoch_length() == 0:
             what = "samples" if self.split is None else f"{self.split} samples"
             raise UserError(f"the datasets hold no {what}", ", ".join(map(str, self.roots)))
 
     def _note_corrupt(self, path: str, reason: str) -> None:
+        """Count a corrupt shard once (with all the samples its manifest lists) and warn once."""
         if path not in self._corrupt_seen:
             self._corrupt_seen.add(path)
             self.stats["corrupt_shards"] += 1
+            self.stats["skipped_samples"] += next((r.samples for refs in self.snapshot.shards for r in refs if str(r.path) == path), 0)
             warnings.warn(f"skipping corrupt shard: {reason}", RuntimeWarning, stacklevel=3)
 
     def quotas(self) -> np.ndarray:
@@ -208,9 +207,8 @@ class ShardStream(IterableDataset):
                 f"{self.epoch} from position {self.position} (persistent_workers must be off, and every "
                 "batch must be passed to advance in order)"
             )
-        for reason in batch["corrupt"]:
-            self._note_corrupt(reason.split(": ", 1)[0], reason)
-        self.stats["skipped_samples"] += int(batch["skipped"])
+        for path, reason in batch["corrupt"]:
+            self._note_corrupt(path, reason)
         self.position = end
         if self.position >= self._end():
             self.next_epoch()
@@ -283,7 +281,7 @@ class _SlotReader:
         self.mine = local_to_global(local, r, R)  # increasing global positions of this worker
         self.mine_windows = plan.window_of(self.mine)
         self.loaded: dict[int, dict[int, tuple | None]] = {}  # window -> global position -> payloads
-        self.new_corrupt: list[str] = []
+        self.new_corrupt: list[tuple[str, str]] = []
         self.seen = set(stream._corrupt_seen)  # a copy: the main process counts via advance()
         self.size = self.cfg.image_size
 
@@ -302,7 +300,7 @@ class _SlotReader:
                     raise
                 if str(ref.path) not in self.seen:
                     self.seen.add(str(ref.path))
-                    self.new_corrupt.append(f"{ref.path}: {str(exc).split(': ', 1)[-1]}")
+                    self.new_corrupt.append((str(ref.path), str(exc)))
                 found = {p: None for p in want.values()}
             for p, payload in found.items():
                 got[p] = None if payload is None else (unit,) + payload
@@ -416,12 +414,19 @@ class StreamLoader:
             persistent_workers=False,
             **kw,
         )
+        it = iter(dl)
         try:
-            for batch in dl:
+            for batch in it:
                 self.stream.advance(batch)
                 yield batch
         except UserError as exc:
             raise _one_line(exc) from None
+        finally:
+            # Stop workers now: left to the garbage collector (an error's traceback holds the
+            # iterator, as does a loop left early) they wait out join timeouts of seconds.
+            shutdown = getattr(it, "_shutdown_workers", None)
+            if shutdown is not None:
+                shutdown()
 
     @property
     def epoch(self) -> int:
@@ -429,7 +434,8 @@ class StreamLoader:
 
     @property
     def stats(self) -> dict:
-        """Training metrics: ``corrupt_shards`` and ``skipped_samples`` so far (skip mode)."""
+        """Training metrics (skip mode): ``corrupt_shards``, the distinct shards skipped so far,
+        and ``skipped_samples``, the samples their manifests list (all splits); plus ``epoch``."""
         return dict(self.stream.stats, epoch=self.stream.epoch)
 
     def state_dict(self) -> dict:
