@@ -1,4 +1,4 @@
-"""``cnsdata preview``: a contact sheet of rendered pose pairs, to look at a recipe's world.
+"""``cnsdata preview [RECIPE]``: a contact sheet of rendered pose pairs, to look at a recipe's world.
 
 Each pair shows the current image beside the desired one, with the pose error (translation,
 rotation) and the scene's objects written under it. Modes: ``default``, ``textureless``
@@ -32,8 +32,9 @@ def mode_config(mode: str, base=None):
 
 
 def render_pairs(n_pairs: int, seed: int, size: int, scene_cfg=None, pose_cfg=None, split: str = "train",
-                 scene_scale: float = 1.0, engine: str = "tiny", catalog=None):
-    """Render ``n_pairs`` pairs, one scene each, from generators derived from ``seed``.
+                 scene_scale: float = 1.0, engine: str = "tiny", catalog=None, K: Intrinsics | None = None):
+    """Render ``n_pairs`` pairs, one scene each, from generators derived from ``seed``, with
+    the canonical camera at ``size`` px (or with ``K`` when given).
 
     Returns a list of dicts with keys scene, T_world_des, T_world_cur, des, cur
     (RenderOutput), rejections, times (seconds: assemble, sample, render)."""
@@ -44,9 +45,9 @@ def render_pairs(n_pairs: int, seed: int, size: int, scene_cfg=None, pose_cfg=No
     scene_cfg = SceneConfig() if scene_cfg is None else scene_cfg
     pose_cfg = PoseConfig() if pose_cfg is None else pose_cfg
     catalog = scene_cfg.catalog if catalog is None else catalog
-    K = Intrinsics.canonical(size)
+    K = Intrinsics.canonical(size) if K is None else K
     out = []
-    with Renderer(size, size, engine) as renderer:
+    with Renderer(K.width, K.height, engine) as renderer:
         for i in range(n_pairs):
             scene_rng, pose_rng = (np.random.default_rng(s) for s in np.random.SeedSequence([seed, i]).spawn(2))
             t0 = time.perf_counter()
@@ -72,14 +73,18 @@ def pair_caption(item) -> str:
 
 
 def configure_parser(parser) -> None:
+    parser.add_argument("recipe", nargs="?", help="data recipe TOML whose [scene], [poses], [camera], scene_scale "
+                        "and renderer to use (default: the built-in defaults)")
     parser.add_argument("--out", required=True, help="PNG file to write")
     parser.add_argument("--mode", choices=MODES, default="default", help="scene randomisation mode")
     parser.add_argument("--pairs", type=int, default=8, help="number of pairs (one scene each)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--size", type=int, default=224, help="image side in pixels (canonical camera)")
+    parser.add_argument("--size", type=int, default=None,
+                        help="canonical camera of this side in pixels (default: the recipe's camera, else 224)")
     parser.add_argument("--split", choices=("train", "val", "test"), default="train")
-    parser.add_argument("--catalog", default=None, help="catalog name or manifest (default: pybullet_data)")
-    parser.add_argument("--engine", choices=("tiny", "egl"), default="tiny")
+    parser.add_argument("--catalog", default=None, help="catalog name or manifest (default: the recipe's, "
+                        "else pybullet_data)")
+    parser.add_argument("--engine", choices=("tiny", "egl"), default=None, help="default: the recipe's, else tiny")
     parser.add_argument("--columns", type=int, default=2)
 
 
@@ -87,16 +92,31 @@ def run(args) -> int:
     from .contact_sheet import contact_sheet
     from .errors import UserError
 
-    if args.pairs < 1 or args.size < 16:
-        raise UserError("--pairs must be >= 1 and --size >= 16")
-    cfg = mode_config(args.mode)
-    if args.catalog:
-        cfg = dataclasses.replace(cfg, catalog=args.catalog)
-    items = render_pairs(args.pairs, args.seed, args.size, cfg, split=args.split, engine=args.engine)
     from .render import ENGINES
 
-    title = (f"cnsdata preview: mode {args.mode}, catalog {cfg.catalog}, split {args.split}, seed {args.seed}, "
-             f"{args.size}px, {ENGINES[args.engine]}")
+    if args.pairs < 1 or (args.size is not None and args.size < 16):
+        raise UserError("--pairs must be >= 1 and --size >= 16")
+    scene_cfg = pose_cfg = K = None
+    scale, engine = 1.0, "tiny"
+    if args.recipe:
+        from .recipe import load_data_recipe
+
+        try:
+            recipe = load_data_recipe(args.recipe)
+        except ValueError as exc:  # a config value out of range
+            raise UserError(str(exc), args.recipe) from None
+        scene_cfg, pose_cfg, scale, engine = recipe.scene, recipe.poses, recipe.scene_scale, recipe.renderer
+        K = recipe.camera.intrinsics() if args.size is None else None
+    size = args.size or 224
+    engine = args.engine or engine
+    cfg = mode_config(args.mode, scene_cfg)
+    if args.catalog:
+        cfg = dataclasses.replace(cfg, catalog=args.catalog)
+    items = render_pairs(args.pairs, args.seed, size, cfg, pose_cfg, split=args.split, scene_scale=scale,
+                         engine=engine, K=K)
+    shape = f"{K.width}x{K.height}px" if K is not None else f"{size}px"
+    title = (f"cnsdata preview: {args.recipe or 'defaults'}, mode {args.mode}, catalog {cfg.catalog}, "
+             f"split {args.split}, seed {args.seed}, {shape}, d* {scale:g}, {ENGINES[engine]}")
     contact_sheet([(it["cur"].rgb, it["des"].rgb, pair_caption(it)) for it in items], args.out,
                   columns=args.columns, labels=("current", "desired"), title=title)
     print(f"{args.out}: {len(items)} pairs")

@@ -189,3 +189,21 @@ def test_preview_command_writes_a_contact_sheet(tmp_path, capsys):
     img = cv2.imread(str(out))
     assert img is not None and img.shape[1] > 2 * 64 and img.std() > 10
     assert "2 pairs" in capsys.readouterr().out
+
+
+def test_preview_follows_a_recipe(tmp_path, capsys):
+    import cv2
+
+    from cnsdata.cli import main
+
+    recipe = tmp_path / "r.toml"
+    recipe.write_text('name = "p"\nscene_scale = 2.0\n[camera]\nwidth = 48\nheight = 32\n'
+                      '[scene]\nmin_objects = 1\nmax_objects = 1\n')
+    out = tmp_path / "sheet.png"
+    assert main(["preview", str(recipe), "--out", str(out), "--pairs", "1", "--columns", "1"]) == 0
+    img = cv2.imread(str(out))
+    assert img.shape[1] == 2 * 48 + 2 + 2 * 6  # two 48 px images, separator, gaps
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[scene]\nmax_objects = 0\n")
+    assert main(["preview", str(bad), "--out", str(out)]) == 2
+    assert str(bad) in capsys.readouterr().err
