@@ -207,3 +207,23 @@ def test_preview_follows_a_recipe(tmp_path, capsys):
     bad.write_text("[scene]\nmax_objects = 0\n")
     assert main(["preview", str(bad), "--out", str(out)]) == 2
     assert str(bad) in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("keep", [True, False])
+def test_a_textured_mesh_keeps_or_drops_its_own_texture(keep):
+    from cnsdata.catalog import load_catalog
+    from cnsdata.scene import ObjectSpec
+
+    e = load_catalog("pybullet_data").get("duck")
+    duck = ObjectSpec("pybullet_data", "duck", e.path, e.split, 0.1 / e.radius, (0.0, 0.0, 0.05),
+                      (0.7071068, 0.0, 0.0, 0.7071068), (1.0, 1.0, 1.0, 1.0), 0.0, None, keep)
+    ambient_only = LightSpec((0.0, 0.0, 1.0), (1.0, 1.0, 1.0), 2.0, 1.0, 0.0, 0.0, False)
+    spec = dataclasses.replace(_empty_spec(), objects=(duck,), light=ambient_only)
+    K = Intrinsics.canonical(96)
+    with Renderer(96, 96) as r:
+        r.load_scene(spec)
+        out = r.render(look_at(np.array([0.0, -0.35, 0.2]), np.array([0.0, 0.0, 0.05])), K, segmentation=True)
+    pix = out.rgb[out.seg == 1].astype(np.float64)
+    assert len(pix) > 500
+    # Under ambient light only, the duck's own texture is the only source of contrast.
+    assert (pix.std(0).max() > 10) if keep else (pix.std(0).max() < 1)
