@@ -31,10 +31,10 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from cnsdata.errors import ShardError, UserError
-from cnsdata.shards import iter_raw_groups
 
 from .augment import AugmentConfig, sample_rng
 from .decode import decode_sample
+from .mcap_read import read_pairs
 from .order import EpochPlan, apportion, epoch_end, local_to_global, rank_length, slot_blocks
 from .snapshot import Snapshot, take_snapshot
 
@@ -307,18 +307,10 @@ class _SlotReader:
         self.loaded[w] = got
 
     def _read(self, ref, want: dict[int, int]) -> dict[int, tuple]:
-        found = {}
-        n = 0
-        for n, (rec, msgs, _tfs) in enumerate(iter_raw_groups(ref.path, self.cfg.validate_crcs), start=1):
-            p = want.get(n - 1)
-            if p is not None:
-                try:
-                    found[p] = (rec, (msgs["/current/image"], msgs["/desired/image"]))
-                except KeyError as exc:
-                    raise ShardError(f"sample {rec.get('index')}: no {exc.args[0]} message", ref.path) from None
-        if n != ref.samples:
-            raise ShardError(f"holds {n} samples but the manifest lists {ref.samples}", ref.path)
-        return found
+        found, count = read_pairs(ref.path, set(want), self.cfg.validate_crcs)
+        if count != ref.samples:
+            raise ShardError(f"holds {count} samples but the manifest lists {ref.samples}", ref.path)
+        return {want[o]: payload for o, payload in found.items()}
 
     def batch(self, begin: int, stop: int) -> dict:
         s, cfg = self.s, self.cfg

@@ -1,0 +1,133 @@
+"""A lean MCAP reader for the training hot path: the three messages a batch needs, nothing else.
+
+The ``mcap`` library builds a Python object per record; at ~12 messages per sample that costs
+about as much as decoding a 128 px image pair. This reader walks the data section with
+``struct`` (MCAP spec: https://mcap.dev/spec), decompresses each chunk once, checks its CRC,
+and keeps only ``/sample`` records and the two ``/current/image`` and ``/desired/image``
+payloads of the samples asked for. A sample is the group of consecutive messages sharing a
+``log_time`` (the shard contract), exactly as :func:`cnsdata.shards.iter_raw_groups` groups
+them; tests check both readers agree. Any structural problem is a :class:`ShardError` naming
+the file.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import zlib
+from pathlib import Path
+
+from cnsdata.errors import ShardError
+
+MAGIC = b"\x89MCAP0\r\n"
+OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_DATA_END = 0x04, 0x05, 0x06, 0x0F
+TOPICS = {"/sample": 0, "/current/image": 1, "/desired/image": 2}
+
+_record = struct.Struct("<BQ")  # opcode, content length
+_chunk = struct.Struct("<QQQII")  # start, end, uncompressed size, uncompressed crc, compression length
+_message = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_u16, _u32, _u64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
+
+
+def _decompress(kind: str, data: memoryview, size: int) -> bytes:
+    if kind == "":
+        return bytes(data)
+    if kind == "zstd":
+        import zstandard
+
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+    if kind == "lz4":
+        import lz4.frame
+
+        return lz4.frame.decompress(data)
+    raise ValueError(f"unknown chunk compression {kind!r}")
+
+
+class _Walker:
+    def __init__(self, want, validate_crcs: bool):
+        self.want, self.validate = want, validate_crcs
+        self.topic_slot: dict[int, int] = {}  # channel id -> TOPICS slot, or -1 for others
+        self.count = 0  # samples seen
+        self.time = None
+        self.group: list | None = None  # [sample json bytes, current payload, desired payload]
+        self.found: dict[int, tuple[dict, tuple[bytes, bytes]]] = {}
+
+    def close_group(self):
+        if self.time is not None:
+            if self.group is not None:
+                self.found[self.count] = self.group
+            self.count += 1
+        self.group = None
+
+    def records(self, buf, start: int, end: int):
+        pos = start
+        while pos < end:
+            if pos + 9 > end:
+                raise ValueError("truncated record header")
+            op, length = _record.unpack_from(buf, pos)
+            body, pos = pos + 9, pos + 9 + length
+            if pos > end:
+                raise ValueError(f"record of {length} bytes runs past the end")
+            if op == OP_MESSAGE:
+                self.message(buf, body, pos)
+            elif op == OP_CHANNEL:
+                cid = _u16.unpack_from(buf, body)[0]
+                n = _u32.unpack_from(buf, body + 4)[0]
+                topic = bytes(buf[body + 8 : body + 8 + n]).decode()
+                self.topic_slot[cid] = TOPICS.get(topic, -1)
+            elif op == OP_CHUNK:
+                t0, t1, size, crc, n = _chunk.unpack_from(buf, body)
+                kind = bytes(buf[body + 32 : body + 32 + n]).decode()
+                dlen = _u64.unpack_from(buf, body + 32 + n)[0]
+                d0 = body + 40 + n
+                data = _decompress(kind, memoryview(buf)[d0 : d0 + dlen], size)
+                if len(data) != size:
+                    raise ValueError(f"chunk decompresses to {len(data)} bytes, expected {size}")
+                if self.validate and crc != 0 and zlib.crc32(data) != crc:
+                    raise ValueError("chunk CRC mismatch")
+                self.records(data, 0, len(data))
+            elif op == OP_DATA_END:
+                return True
+        return False
+
+    def message(self, buf, body: int, end: int):
+        cid, _seq, log_time, _pub = _message.unpack_from(buf, body)
+        if log_time != self.time:
+            self.close_group()
+            self.time = log_time
+            if self.want is None or self.count in self.want:
+                self.group = [None, None, None]
+        if self.group is not None:
+            slot = self.topic_slot.get(cid)
+            if slot is None:
+                raise ValueError(f"message on channel {cid} before its channel record")
+            if slot >= 0:
+                self.group[slot] = bytes(buf[body + 22 : end])
+
+
+def read_pairs(path: str | Path, want: set[int] | None = None, validate_crcs: bool = True):
+    """Read one shard: ``(found, count)`` where ``found[i] = (record, (current, desired))``
+    for each wanted sample position i (file order; all when ``want`` is None), ``record`` the
+    parsed ``/sample`` JSON and the images their ``foxglove.CompressedImage`` payloads, and
+    ``count`` the number of samples in the file."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            buf = f.read()
+        if buf[:8] != MAGIC:
+            raise ValueError("no MCAP magic")
+        w = _Walker(want, validate_crcs)
+        if not w.records(buf, 8, len(buf)):
+            raise ValueError("no data-end record (truncated file)")
+        w.close_group()
+        found = {}
+        for i, (rec, cur, des) in w.found.items():
+            if rec is None or cur is None or des is None:
+                missing = [t for t, v in zip(TOPICS, (rec, cur, des)) if v is None]
+                raise ValueError(f"sample {i} has no {', '.join(missing)} message")
+            found[i] = (json.loads(rec), (cur, des))
+        return found, w.count
+    except FileNotFoundError:
+        raise ShardError("shard file is missing", path) from None
+    except Exception as exc:  # struct, zstd, json and our own ValueErrors mean the same here
+        raise ShardError(f"corrupt shard ({type(exc).__name__}: {exc})", path) from None
