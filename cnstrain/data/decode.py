@@ -33,6 +33,26 @@ def resize(img: np.ndarray, height: int, width: int) -> np.ndarray:
     return cv2.resize(img, (width, height), interpolation=interp)
 
 
+def _split_writes_in_place() -> bool:
+    img = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
+    out = np.zeros((3, 2, 3), np.uint8)
+    cv2.split(img, [out[2], out[1], out[0]])
+    return np.array_equal(out, img.transpose(2, 0, 1)[::-1])
+
+
+_SPLIT_IN_PLACE = _split_writes_in_place()
+
+
+def to_planes(bgr: np.ndarray, out: np.ndarray) -> None:
+    """uint8 BGR [H, W, 3] into ``out``, uint8 RGB [3, H, W]. ``cv2.split`` writes straight into
+    the three planes of ``out`` (3x faster than a strided numpy copy), which is checked once
+    at import; otherwise numpy copies."""
+    if _SPLIT_IN_PLACE:
+        cv2.split(bgr, [out[2], out[1], out[0]])
+    else:
+        out[...] = bgr.transpose(2, 0, 1)[::-1]
+
+
 def decode_sample(
     rec: dict,
     payloads: tuple[bytes, bytes],
@@ -59,5 +79,5 @@ def decode_sample(
             bgr = resize(bgr, *size)
         if augment is not None:
             bgr = augment_image(bgr, augment, rng)
-        out[...] = bgr.transpose(2, 0, 1)[::-1]  # [H, W, BGR] -> [RGB, H, W]
+        to_planes(bgr, out)
     return K if size is None else K.scaled(size[1], size[0])
