@@ -38,9 +38,14 @@ PURPOSES = {"split": 1, "scene": 2, "poses": 3, "focal": 4}
 RENDERER_NAMES = {"tiny": "pybullet-tinyrenderer", "egl": "pybullet-egl"}
 
 
-def rng_for(seed: int, purpose: str, index: int) -> np.random.Generator:
-    """The generator of one draw: a pure function of (seed, purpose, index)."""
-    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(PURPOSES[purpose], int(index))))
+SCENE_ATTEMPTS = 8
+"""Scenes redrawn (with derived seeds) when one of their pairs finds no visible pose pair."""
+
+
+def rng_for(seed: int, purpose: str, index: int, attempt: int = 0) -> np.random.Generator:
+    """The generator of one draw: a pure function of (seed, purpose, index[, attempt])."""
+    key = (PURPOSES[purpose], int(index)) + ((int(attempt),) if attempt else ())
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=key))
 
 
 def shard_name(k: int) -> str:
@@ -135,8 +140,6 @@ class ShardBuilder:
         }
 
     def build(self, k: int, out_dir: Path) -> tuple[ShardEntry, ShardStats]:
-        from .scene import assemble_scene
-
         r = self.recipe
         S, per_scene = r.output.samples_per_shard, r.output.samples_per_scene
         stats = ShardStats()
@@ -145,22 +148,40 @@ class ShardBuilder:
         path = out_dir / SHARD_DIR / shard_name(k)
         with ShardWriter(path, self.provenance(k)) as writer:
             for first in range(k * S, (k + 1) * S, per_scene):
-                scene_index = first // per_scene
-                split = scene_split(r, scene_index)
-                scene_id = f"scene-{scene_index:07d}"
-                spec = assemble_scene(rng_for(r.seed, "scene", scene_index), self.catalog, r.scene, r.scene_scale, split, scene_id)
-                self.renderer.load_scene(spec, {self.catalog.name: self.catalog})
-                spec_dict = spec.to_dict()
-                writer.add_scene(scene_id, spec_dict)
-                stats.scenes += 1
-                for g in range(first, first + per_scene):
-                    writer.add(self._sample(g, spec, split, timed, stats))
+                spec, samples = self._scene_samples(first, per_scene, timed, stats)
+                writer.add_scene(spec.scene_id, spec.to_dict())
+                for sample in samples:
+                    writer.add(sample)
         stats.samples = S
         stats.wall_s = time.perf_counter() - t0
         stats.render_s = timed.seconds
         return ShardEntry(shard_name(k), S, writer.sha256, k * S), stats
 
-    def _sample(self, g: int, spec, split: str, renderer, stats: ShardStats) -> Sample:
+    def _scene_samples(self, first: int, count: int, renderer, stats: ShardStats):
+        """One scene and its ``count`` samples. A scene in which some pair finds no visible
+        pose pair (e.g. a single tiny object) is redrawn from a derived seed."""
+        from .sampling import VisibilityError
+        from .scene import assemble_scene
+
+        r = self.recipe
+        scene_index = first // r.output.samples_per_scene
+        split = scene_split(r, scene_index)
+        scene_id = f"scene-{scene_index:07d}"
+        for attempt in range(SCENE_ATTEMPTS):
+            rng = rng_for(r.seed, "scene", scene_index, attempt)
+            spec = assemble_scene(rng, self.catalog, r.scene, r.scene_scale, split, scene_id)
+            self.renderer.load_scene(spec, {self.catalog.name: self.catalog})
+            try:
+                samples = [self._sample(g, spec, split, renderer, stats, attempt) for g in range(first, first + count)]
+            except VisibilityError as exc:
+                stats.rejections["scenes_redrawn"] = stats.rejections.get("scenes_redrawn", 0) + 1
+                last = exc
+                continue
+            stats.scenes += 1
+            return spec, samples
+        raise UserError(f"{scene_id}: no visible pose pairs in {SCENE_ATTEMPTS} scene draws ({last})")
+
+    def _sample(self, g: int, spec, split: str, renderer, stats: ShardStats, attempt: int = 0) -> Sample:
         from .sampling import sample_visible_pair
 
         r = self.recipe
@@ -168,7 +189,7 @@ class ShardBuilder:
         focal = lo if hi == lo else float(rng_for(r.seed, "focal", g).uniform(lo, hi))
         K = r.camera.intrinsics(focal)
         T_des, T_cur, (des, cur), rejections = sample_visible_pair(
-            renderer, spec, rng_for(r.seed, "poses", g), r.poses, K, depth=r.output.store_depth
+            renderer, spec, rng_for(r.seed, "poses", g, attempt), r.poses, K, depth=r.output.store_depth
         )
         for key, n in rejections.items():
             stats.rejections[key] = stats.rejections.get(key, 0) + n
@@ -304,7 +325,7 @@ def generate(
         f"in {wall:.1f} s ({totals.samples / wall:.1f} samples/s, {workers} worker(s), engine {engine}); "
         f"renderer {share:.0%} of worker time; {redraws} pose redraws "
         f"(centre out of view {rej.get('center_out_of_view', 0)}, few object pixels {rej.get('few_object_pixels', 0)}, "
-        f"blank {rej.get('blank_image', 0)}); dataset {out_dir} holds {manifest.num_samples} samples"
+        f"blank {rej.get('blank_image', 0)}, scenes redrawn {rej.get('scenes_redrawn', 0)}); dataset {out_dir} holds {manifest.num_samples} samples"
     )
     return manifest
 
