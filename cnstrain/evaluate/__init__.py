@@ -1,0 +1,118 @@
+"""``cnstrain eval``: the closed-loop servo benchmark (SR, TE, RE, steps, FPS) in pybullet.
+
+::
+
+    cnstrain eval --policy POLICY --bench BENCH --out DIR      # evaluate, write DIR/results.*
+    cnstrain eval --build recipes/bench/*.toml --out manifests/benchmarks   # (re)build manifests
+    cnstrain eval --table DIR [DIR ...]                         # one paper-format table
+
+POLICY is a baseline name (pbvs-oracle, canonical-oracle, sift-pbvs, orb-pbvs, sift-ibvs,
+orb-ibvs), a training run directory, a checkpoint folder or a model.safetensors file. BENCH is
+a bench recipe (recipes/bench/*.toml) or a built manifest (manifests/benchmarks/*.json).
+See docs/benchmark.md.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from cnsdata.errors import UserError
+
+from .bench import (Benchmark, BenchRecipe, Episode, LoopConfig, build_benchmark, load_bench_recipe,
+                    load_benchmark, read_manifest, write_manifest)
+from .loop import EpisodeResult, run_episode
+from .policies import NAMES, PolicySpec, build_policy, make_spec
+
+__all__ = ["Benchmark", "BenchRecipe", "Episode", "EpisodeResult", "LoopConfig", "PolicySpec", "build_benchmark",
+           "build_policy", "configure_parser", "evaluate_policy", "load_benchmark", "make_spec", "read_manifest",
+           "run", "run_episode", "write_manifest"]
+
+
+def configure_parser(p) -> None:
+    p.add_argument("policy_pos", nargs="?", metavar="POLICY", help="same as --policy")
+    p.add_argument("--policy", help=f"baseline name ({', '.join(NAMES)}), run dir, checkpoint or model.safetensors")
+    p.add_argument("--bench", help="bench recipe (.toml) or benchmark manifest (.json)")
+    p.add_argument("--out", help="output directory (results.json, results.md, plots); with --build: manifest folder")
+    p.add_argument("--workers", type=int, default=2, help="parallel worker processes (default 2)")
+    p.add_argument("--episodes", type=int, default=None, metavar="N", help="only the first N episodes")
+    p.add_argument("--no-hybrid", action="store_true", help="neural policy: PBVS only (Table I row 7)")
+    p.add_argument("--focal-unaware", action="store_true",
+                   help="neural policy / canonical-oracle: no denormalisation (d* = 1, no focal correction)")
+    p.add_argument("--kalman", action="store_true", help="smooth the commanded velocity with a Kalman filter")
+    p.add_argument("--kalman-q", type=float, default=1.0, help="Kalman process noise (unit-world (1/s^2)^2)")
+    p.add_argument("--kalman-r", type=float, default=1e-3, help="Kalman measurement noise (unit-world (1/s)^2)")
+    p.add_argument("--device", default="cpu", help="torch device of the neural policy")
+    p.add_argument("--label", default=None, help="row label in the tables (default from the policy and options)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--build", nargs="+", metavar="RECIPE", help="build benchmark manifests from bench recipes")
+    p.add_argument("--table", nargs="+", metavar="DIR", help="print one table of several eval output directories")
+
+
+def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path | None = None, workers: int = 2,
+                    episodes: int | None = None, plots: bool = True, progress: bool = False, label: str | None = None,
+                    **options) -> dict:
+    """Evaluate ``policy`` (name or path) on ``bench``; writes ``out`` when given; returns
+    the results dict (what results.json holds)."""
+    from .report import build_results, write_outputs
+    from .runner import evaluate
+
+    b = bench if isinstance(bench, Benchmark) else load_benchmark(bench, progress=progress)
+    opts = {k: v for k, v in options.items() if v is not None}
+    opts.setdefault("dt", b.recipe.loop.dt)
+    spec = make_spec(policy, **opts)
+    if spec.neural:
+        import os
+
+        opts_threads = max(1, (os.cpu_count() or 1) // max(1, workers))
+        spec = make_spec(policy, **dict(opts, torch_threads=opts_threads))
+    n = len(b.episodes) if episodes is None else max(0, min(episodes, len(b.episodes)))
+    if n == 0:
+        raise UserError("no episode to run (--episodes must be at least 1)")
+    results = evaluate(spec, b, workers, episodes=list(range(n)), progress=progress)
+    options_out = {"hybrid": spec.hybrid, "focal_aware": spec.focal_aware, "kalman": spec.kalman}
+    if spec.kalman:
+        options_out.update(kalman_q=spec.kalman_q, kalman_r=spec.kalman_r)
+    res = build_results(label or spec.label(), spec.policy, b, results, options_out)
+    if out is not None:
+        write_outputs(out, res, results, b, plots=plots)
+    return res
+
+
+def run(args) -> int:
+    from .report import combined_table, pm, sr_text
+
+    if args.table:
+        print(combined_table(args.table), end="")
+        return 0
+    if args.build:
+        if not args.out:
+            raise UserError("--build needs --out (the manifest folder, e.g. manifests/benchmarks)")
+        for path in args.build:
+            recipe = load_bench_recipe(path)
+            dest = write_manifest(build_benchmark(recipe, progress=not args.no_progress), Path(args.out) / f"{recipe.name}.json")
+            print(f"cnstrain eval: wrote {dest} ({recipe.episodes} episodes, recipe {recipe.hash[:12]})")
+        return 0
+    policy = args.policy or args.policy_pos
+    if args.policy and args.policy_pos and args.policy != args.policy_pos:
+        raise UserError("give the policy once (positional or --policy)")
+    if not policy:
+        raise UserError("--policy is required (a baseline name, run directory, checkpoint or model.safetensors)")
+    if not args.bench:
+        raise UserError("--bench is required (a bench recipe .toml or manifest .json)")
+    if not args.out:
+        raise UserError("--out is required (the output directory)")
+    if args.workers < 1:
+        raise UserError("--workers must be at least 1")
+    if args.episodes is not None and args.episodes < 1:
+        raise UserError("--episodes must be at least 1")
+    res = evaluate_policy(policy, args.bench, args.out, args.workers, args.episodes, plots=not args.no_plots,
+                          progress=not args.no_progress, label=args.label, hybrid=not args.no_hybrid,
+                          focal_aware=not args.focal_unaware, kalman=args.kalman, kalman_q=args.kalman_q,
+                          kalman_r=args.kalman_r, device=args.device)
+    s = res["summary"]
+    print(f"cnstrain eval: {res['label']} on {res['bench']['name']}: SR {sr_text(s)}, "
+          f"TE {pm(s['te_mm']['success'])} mm, RE {pm(s['re_deg']['success'])} deg (successes); "
+          f"wrote {Path(args.out) / 'results.json'}")
+    return 0

@@ -1,0 +1,55 @@
+"""Benchmark statistics: success rate with a Wilson interval, error and step statistics."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+Z95 = 1.959963984540054
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95 % by default); (0, 1) for n = 0."""
+    if n <= 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def mean_std(values) -> dict:
+    """{"mean", "std", "n"} (population std; None for no values)."""
+    v = np.asarray(list(values), dtype=np.float64)
+    if v.size == 0:
+        return {"mean": None, "std": None, "n": 0}
+    return {"mean": float(v.mean()), "std": float(v.std()), "n": int(v.size)}
+
+
+def summarise(records: list[dict]) -> dict:
+    """The summary of per-episode records (see :meth:`EpisodeResult.record`)."""
+    n = len(records)
+    ok = [r for r in records if r["success"]]
+    lo, hi = wilson_interval(len(ok), n)
+    act_s = sum(r["act_seconds"] for r in records)
+    calls = sum(r["steps"] for r in records)
+    reasons: dict[str, int] = {}
+    for r in records:
+        reasons[r["stop_reason"]] = reasons.get(r["stop_reason"], 0) + 1
+    return {
+        "episodes": n,
+        "successes": len(ok),
+        "success_rate": len(ok) / n if n else 0.0,
+        "success_rate_ci95": [lo, hi],
+        "te_mm": {"success": mean_std(r["te_mm"] for r in ok), "all": mean_std(r["te_mm"] for r in records)},
+        "re_deg": {"success": mean_std(r["re_deg"] for r in ok), "all": mean_std(r["re_deg"] for r in records)},
+        "steps": {"success": mean_std(r["steps"] for r in ok), "all": mean_std(r["steps"] for r in records)},
+        "converged_seconds": mean_std(r["steps"] * r.get("dt", 0.02) for r in ok),
+        "fps": calls / act_s if act_s > 0 else None,
+        "policy_calls": calls,
+        "failed_steps": sum(r["failed_steps"] for r in records),
+        "out_of_view_steps": sum(r.get("out_of_view_steps", 0) for r in records),
+        "stop_reasons": dict(sorted(reasons.items())),
+    }

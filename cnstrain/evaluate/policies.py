@@ -1,0 +1,122 @@
+"""Every policy the benchmark runs, by name or by path, behind :class:`cnsdata.policy.Policy`.
+
+A POLICY argument is one of:
+
+- a baseline name: ``pbvs-oracle`` (PBVS on the true pose, the ceiling), ``canonical-oracle``
+  (a perfect canonical-camera policy, see :mod:`.oracles`), ``sift-pbvs``, ``orb-pbvs``,
+  ``sift-ibvs``, ``orb-ibvs`` (:mod:`cnsdata.baselines`);
+- a training run directory (its latest complete checkpoint), a checkpoint folder
+  (``RUN/checkpoints/step-N``) or a ``model.safetensors`` file: the neural policy.
+
+Options: ``hybrid`` (neural: hybrid/PBVS switch, else PBVS only), ``focal_aware`` (neural and
+canonical oracle: denormalise for the real focal length and d*, else not), ``kalman`` (smooth
+any policy's velocity, :mod:`.smoothing`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from cnsdata.baselines import BASELINES
+from cnsdata.errors import UserError
+
+ORACLES = ("pbvs-oracle", "canonical-oracle")
+NAMES = ORACLES + tuple(BASELINES)
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """What to build in each worker (picklable)."""
+
+    policy: str
+    """Baseline name, or the resolved path of a model.safetensors file."""
+    hybrid: bool = True
+    focal_aware: bool = True
+    kalman: bool = False
+    kalman_q: float = 1.0
+    kalman_r: float = 1e-3
+    dt: float = 1.0 / 50.0
+    device: str = "cpu"
+    torch_threads: int = 1
+
+    @property
+    def neural(self) -> bool:
+        return self.policy not in NAMES
+
+    def label(self) -> str:
+        """A row label for tables."""
+        if self.neural:
+            p = Path(self.policy)
+            parts = [p.parent.name if p.name == "model.safetensors" else p.name]
+            if len(p.parents) >= 3 and p.parent.parent.name == "checkpoints":
+                parts = [p.parents[2].name, p.parent.name]
+            base = "cnsv2 " + "/".join(parts)
+            extra = [] if self.hybrid else ["PBVS only"]
+        else:
+            base, extra = self.policy, []
+        if (self.neural or self.policy == "canonical-oracle") and not self.focal_aware:
+            extra.append("unaware")
+        if self.kalman:
+            extra.append("Kalman")
+        return base + (f" ({', '.join(extra)})" if extra else "")
+
+
+def resolve_model_path(arg: str) -> Path:
+    """A run dir, checkpoint folder or safetensors file -> the model.safetensors to load."""
+    p = Path(arg)
+    if p.is_file():
+        return p
+    if not p.exists():
+        raise UserError(f"not a policy name ({', '.join(NAMES)}) nor an existing path", arg)
+    if (p / "model.safetensors").is_file():
+        return p / "model.safetensors"
+    if (p / "checkpoints").is_dir():
+        try:
+            from cnstrain.checkpoint import latest_checkpoint
+        except ImportError:  # pragma: no cover - the module ships with cnstrain
+            latest_checkpoint = _latest_checkpoint
+        ck = latest_checkpoint(p)
+        if ck is None:
+            raise UserError("training run has no complete checkpoint yet", p)
+        return ck / "model.safetensors"
+    raise UserError("directory is neither a training run (checkpoints/) nor a checkpoint (model.safetensors)", p)
+
+
+def _latest_checkpoint(run_dir: Path):
+    found = [c for c in (run_dir / "checkpoints").glob("step-*") if (c / "COMPLETE").is_file()]
+    return max(found, key=lambda c: int(c.name.split("-")[1])) if found else None
+
+
+def make_spec(policy: str, **options) -> PolicySpec:
+    if policy in NAMES:
+        return PolicySpec(policy, **options)
+    return PolicySpec(str(resolve_model_path(policy)), **options)
+
+
+def build_policy(spec: PolicySpec):
+    """Instantiate the policy a spec names (in the worker that runs it)."""
+    if spec.policy == "pbvs-oracle":
+        from cnsdata.policy import PBVSOracle
+
+        policy = PBVSOracle()
+        policy.uses_images = False
+    elif spec.policy == "canonical-oracle":
+        from .oracles import CanonicalOracle
+
+        policy = CanonicalOracle(aware=spec.focal_aware)
+    elif spec.policy in BASELINES:
+        policy = BASELINES[spec.policy]()
+    else:
+        import torch
+
+        from cnstrain.policy import NeuralPolicy
+
+        torch.set_num_threads(max(1, spec.torch_threads))
+        policy = NeuralPolicy.from_checkpoint(spec.policy, hybrid=spec.hybrid, focal_aware=spec.focal_aware,
+                                              device=spec.device)
+    if spec.kalman:
+        from .smoothing import KalmanSmoothed
+
+        policy = KalmanSmoothed(policy, spec.dt, spec.kalman_q, spec.kalman_r)
+    return policy

@@ -1,0 +1,150 @@
+"""What ``cnstrain eval`` writes: results.json, results.md, trajectories.npz and PNG plots."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from cnsdata.errors import UserError
+
+from .loop import EpisodeResult
+from .metrics import summarise
+
+RESULTS_VERSION = 1
+
+
+def pm(stat: dict, digits: int = 3) -> str:
+    """'mean±std' of a mean_std dict, or '-' when empty."""
+    if not stat or stat.get("n", 0) == 0:
+        return "-"
+    return f"{stat['mean']:.{digits}f}±{stat['std']:.{digits}f}"
+
+
+def sr_text(s: dict) -> str:
+    lo, hi = s["success_rate_ci95"]
+    return f"{s['successes']}/{s['episodes']} [{100 * lo:.0f}-{100 * hi:.0f} %]"
+
+
+def build_results(label: str, policy: str, bench, results: list[EpisodeResult], options: dict) -> dict:
+    dt = bench.recipe.loop.dt
+    records = [dict(r.record(), dt=dt) for r in results]
+    return {"version": RESULTS_VERSION, "label": label, "policy": policy, "options": options,
+            "bench": {"name": bench.name, "description": bench.recipe.description, "source": bench.source,
+                      "recipe_hash": bench.recipe.hash},
+            "loop": {k: getattr(bench.recipe.loop, k) for k in bench.recipe.loop.__dataclass_fields__},
+            "summary": summarise(records), "episodes": records}
+
+
+TABLE_HEADER = ("| Configuration | SR | TE (mm) | RE (deg) | TE all (mm) | RE all (deg) | steps | FPS |\n"
+                "|---|---|---|---|---|---|---|---|\n")
+
+
+def table_row(res: dict, label: str | None = None) -> str:
+    s = res["summary"]
+    fps = "-" if s["fps"] is None else f"{s['fps']:.0f}"
+    return (f"| {label or res['label']} | {sr_text(s)} | {pm(s['te_mm']['success'])} | {pm(s['re_deg']['success'])} "
+            f"| {pm(s['te_mm']['all'], 1)} | {pm(s['re_deg']['all'], 2)} | {pm(s['steps']['success'], 0)} | {fps} |\n")
+
+
+def results_markdown(res: dict) -> str:
+    s = res["summary"]
+    lines = [f"# {res['label']} on {res['bench']['name']}\n\n",
+             f"{res['bench']['description']}\n\n" if res["bench"]["description"] else "",
+             "SR with its Wilson 95 % interval; TE and RE as mean±std over the successful episodes "
+             "(the paper's format), then over all episodes; steps to stop of the successful episodes; "
+             "FPS of policy.act alone.\n\n",
+             TABLE_HEADER, table_row(res),
+             f"\nStop reasons: {', '.join(f'{k} {v}' for k, v in s['stop_reasons'].items())}; "
+             f"steps without an estimate: {s['failed_steps']} of {s['policy_calls']}; "
+             f"steps with the scene centre out of view: {s.get('out_of_view_steps', 0)}.\n\n",
+             "| episode | success | stop | steps | TE (mm) | RE (deg) | initial TE (mm) | initial RE (deg) | d* (m) |\n",
+             "|---|---|---|---|---|---|---|---|---|\n"]
+    for r in res["episodes"]:
+        lines.append(f"| {r['index']} | {'yes' if r['success'] else 'no'} | {r['stop_reason']} | {r['steps']} "
+                     f"| {r['te_mm']:.3f} | {r['re_deg']:.3f} | {r['initial_te_mm']:.0f} | {r['initial_re_deg']:.1f} "
+                     f"| {r['d_star']:.3f} |\n")
+    lines.append("\n![camera paths](trajectories-3d.png)\n\n![errors](errors.png)\n")
+    return "".join(lines)
+
+
+def plot_trajectories(results: list[EpisodeResult], bench, path: Path, max_paths: int = 6) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    eps = {e.index: e for e in bench.episodes}
+    fig = plt.figure(figsize=(7, 6))
+    ax = fig.add_subplot(projection="3d")
+    for k, r in enumerate(results[:max_paths]):
+        e = eps[r.index]
+        c = f"C{k % 10}"
+        p = r.positions
+        ax.plot(p[:, 0], p[:, 1], p[:, 2], color=c, lw=1.2, label=f"ep {r.index} ({'ok' if r.success else r.stop_reason})")
+        ax.scatter(*p[0], color=c, marker="o", s=18)
+        d = e.T_world_des[:3, 3]
+        ax.scatter(*d, color=c, marker="*", s=80)
+        ax.quiver(*d, *(e.T_world_des[:3, 2] * 0.1 * e.d_star), color=c, lw=0.8)
+        ax.scatter(*e.spec.center, color="k", marker="x", s=30)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.set_title("camera paths (o start, * desired, x scene centre)")
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_errors(results: list[EpisodeResult], dt: float, path: Path, max_curves: int = 20) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for k, r in enumerate(results[:max_curves]):
+        t = np.arange(len(r.errors)) * dt
+        style = "-" if r.success else "--"
+        axes[0].semilogy(t, np.maximum(r.errors[:, 0], 1e-4), style, lw=1, color=f"C{k % 10}")
+        axes[1].semilogy(t, np.maximum(r.errors[:, 1], 1e-5), style, lw=1, color=f"C{k % 10}")
+    axes[0].set_ylabel("translation error (mm)")
+    axes[1].set_ylabel("rotation error (deg)")
+    for a in axes:
+        a.set_xlabel("time (s)")
+        a.grid(True, which="both", alpha=0.3)
+    fig.suptitle("errors against time (dashed: failed episodes)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_outputs(out_dir: str | Path, res: dict, results: list[EpisodeResult], bench, plots: bool = True) -> Path:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(res, indent=1) + "\n")
+    (out / "results.md").write_text(results_markdown(res))
+    np.savez_compressed(out / "trajectories.npz", **{
+        f"ep{r.index:04d}_{k}": getattr(r, k) for r in results for k in ("positions", "errors", "velocities")})
+    if plots:
+        plot_trajectories(results, bench, out / "trajectories-3d.png")
+        plot_errors(results, bench.recipe.loop.dt, out / "errors.png")
+    return out
+
+
+def combined_table(dirs: list[str]) -> str:
+    """The paper-format table of several eval output directories (one row each)."""
+    rows = [TABLE_HEADER.replace("| Configuration |", "| Configuration | Set |").replace("|---|", "|---|---|", 1)]
+    for d in dirs:
+        p = Path(d) / "results.json"
+        if not p.is_file():
+            raise UserError("no results.json here (not a cnstrain eval output directory)", d)
+        try:
+            res = json.loads(p.read_text())
+            row = table_row(res)
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise UserError(f"malformed results.json ({type(exc).__name__})", p) from None
+        rows.append(row.replace(f"| {res['label']} |", f"| {res['label']} | {res['bench']['name']} |", 1))
+    return "".join(rows)
