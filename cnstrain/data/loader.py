@@ -284,6 +284,7 @@ class _SlotReader:
         self.new_corrupt: list[tuple[str, str]] = []
         self.seen = set(stream._corrupt_seen)  # a copy: the main process counts via advance()
         self.size = self.cfg.image_size
+        self.in_worker = get_worker_info() is not None
 
     def _load(self, w: int) -> None:
         positions = self.mine[self.mine_windows == w]
@@ -332,8 +333,12 @@ class _SlotReader:
             K0 = present[0][1][1]["K"]
             H, W = int(K0["height"]), int(K0["width"])
         n = len(present)
-        cur = np.empty((n, 3, H, W), np.uint8)
-        des = np.empty((n, 3, H, W), np.uint8)
+        # In a worker, the images go straight into shared memory: the DataLoader then passes
+        # a handle to the main process instead of copying the pixels once more.
+        pair = torch.empty((2, n, 3, H, W), dtype=torch.uint8)
+        if self.in_worker:
+            pair.share_memory_()
+        cur, des = pair[0].numpy(), pair[1].numpy()
         for i, (p, (unit, rec, payloads)) in enumerate(present):
             k = rec["K"]
             if self.size is None and (int(k["height"]), int(k["width"])) != (H, W):
@@ -347,13 +352,13 @@ class _SlotReader:
             path = s.snapshot.shards[unit.source][unit.shard].path
             K = decode_sample(rec, payloads, self.size, cfg.augment, rng, cur[i], des[i], path)
             present[i] = (p, (unit, rec, K))
-        return self._emit(present, [cur, des], begin, stop)
+        return self._emit(present, [pair[0], pair[1]], begin, stop)
 
     def _emit(self, present, images, begin, stop) -> dict:
         n = len(present)
         recs = [it[1] for _p, it in present]
         if images:
-            cur, des = (torch.from_numpy(a) for a in images)
+            cur, des = images
         else:
             H, W = self.size or (0, 0)
             cur = des = torch.zeros((0, 3, H, W), dtype=torch.uint8)

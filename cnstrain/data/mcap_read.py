@@ -13,6 +13,8 @@ the file.
 from __future__ import annotations
 
 import json
+import mmap
+import os
 import struct
 import zlib
 from pathlib import Path
@@ -31,7 +33,7 @@ _u16, _u32, _u64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 
 def _decompress(kind: str, data: memoryview, size: int) -> bytes:
     if kind == "":
-        return bytes(data)
+        return bytes(data)  # a copy: payloads must outlive the file mapping
     if kind == "zstd":
         import zstandard
 
@@ -47,40 +49,51 @@ class _Walker:
     def __init__(self, want, validate_crcs: bool):
         self.want, self.validate = want, validate_crcs
         self.topic_slot: dict[int, int] = {}  # channel id -> TOPICS slot, or -1 for others
-        self.count = 0  # samples seen
+        self.count = -1  # index of the current sample (a group of messages with one log_time)
         self.time = None
         self.group: list | None = None  # [sample json bytes, current payload, desired payload]
-        self.found: dict[int, tuple[dict, tuple[bytes, bytes]]] = {}
+        self.found: dict[int, list] = {}
 
-    def close_group(self):
-        if self.time is not None:
-            if self.group is not None:
-                self.found[self.count] = self.group
-            self.count += 1
-        self.group = None
-
-    def records(self, buf, start: int, end: int):
+    def records(self, buf, start: int, end: int) -> bool:
+        """Walk the records in ``buf[start:end]``; True once the data-end record is met.
+        The message branch is inlined: it runs a dozen times per sample."""
+        unpack_record, unpack_message = _record.unpack_from, _message.unpack_from
+        topic_slot, want = self.topic_slot, self.want
         pos = start
         while pos < end:
             if pos + 9 > end:
                 raise ValueError("truncated record header")
-            op, length = _record.unpack_from(buf, pos)
+            op, length = unpack_record(buf, pos)
             body, pos = pos + 9, pos + 9 + length
             if pos > end:
                 raise ValueError(f"record of {length} bytes runs past the end")
             if op == OP_MESSAGE:
-                self.message(buf, body, pos)
+                cid, _seq, log_time, _pub = unpack_message(buf, body)
+                if log_time != self.time:
+                    self.time = log_time
+                    self.count += 1
+                    self.group = None
+                    if want is None or self.count in want:
+                        self.group = self.found[self.count] = [None, None, None]
+                if self.group is not None:
+                    slot = topic_slot.get(cid)
+                    if slot is None:
+                        raise ValueError(f"message on channel {cid} before its channel record")
+                    if slot >= 0:
+                        self.group[slot] = bytes(buf[body + 22 : pos])
             elif op == OP_CHANNEL:
                 cid = _u16.unpack_from(buf, body)[0]
                 n = _u32.unpack_from(buf, body + 4)[0]
                 topic = bytes(buf[body + 8 : body + 8 + n]).decode()
-                self.topic_slot[cid] = TOPICS.get(topic, -1)
+                topic_slot[cid] = TOPICS.get(topic, -1)
             elif op == OP_CHUNK:
-                t0, t1, size, crc, n = _chunk.unpack_from(buf, body)
+                _t0, _t1, size, crc, n = _chunk.unpack_from(buf, body)
                 kind = bytes(buf[body + 32 : body + 32 + n]).decode()
                 dlen = _u64.unpack_from(buf, body + 32 + n)[0]
                 d0 = body + 40 + n
-                data = _decompress(kind, memoryview(buf)[d0 : d0 + dlen], size)
+                if d0 + dlen > pos:
+                    raise ValueError("chunk data runs past its record")
+                data = _decompress(kind, buf[d0 : d0 + dlen], size)
                 if len(data) != size:
                     raise ValueError(f"chunk decompresses to {len(data)} bytes, expected {size}")
                 if self.validate and crc != 0 and zlib.crc32(data) != crc:
@@ -89,20 +102,6 @@ class _Walker:
             elif op == OP_DATA_END:
                 return True
         return False
-
-    def message(self, buf, body: int, end: int):
-        cid, _seq, log_time, _pub = _message.unpack_from(buf, body)
-        if log_time != self.time:
-            self.close_group()
-            self.time = log_time
-            if self.want is None or self.count in self.want:
-                self.group = [None, None, None]
-        if self.group is not None:
-            slot = self.topic_slot.get(cid)
-            if slot is None:
-                raise ValueError(f"message on channel {cid} before its channel record")
-            if slot >= 0:
-                self.group[slot] = bytes(buf[body + 22 : end])
 
 
 def read_pairs(path: str | Path, want: set[int] | None = None, validate_crcs: bool = True):
@@ -113,20 +112,26 @@ def read_pairs(path: str | Path, want: set[int] | None = None, validate_crcs: bo
     path = Path(path)
     try:
         with open(path, "rb") as f:
-            buf = f.read()
-        if buf[:8] != MAGIC:
-            raise ValueError("no MCAP magic")
-        w = _Walker(want, validate_crcs)
-        if not w.records(buf, 8, len(buf)):
-            raise ValueError("no data-end record (truncated file)")
-        w.close_group()
+            size = os.fstat(f.fileno()).st_size
+            if size < len(MAGIC):
+                raise ValueError("shorter than the MCAP magic")
+            with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:  # no copy of the file
+                buf = memoryview(mm)
+                try:
+                    if buf[:8] != MAGIC:
+                        raise ValueError("no MCAP magic")
+                    w = _Walker(want, validate_crcs)
+                    if not w.records(buf, 8, len(buf)):
+                        raise ValueError("no data-end record (truncated file)")
+                finally:
+                    buf.release()
         found = {}
         for i, (rec, cur, des) in w.found.items():
             if rec is None or cur is None or des is None:
                 missing = [t for t, v in zip(TOPICS, (rec, cur, des)) if v is None]
                 raise ValueError(f"sample {i} has no {', '.join(missing)} message")
             found[i] = (json.loads(rec), (cur, des))
-        return found, w.count
+        return found, w.count + 1
     except FileNotFoundError:
         raise ShardError("shard file is missing", path) from None
     except Exception as exc:  # struct, zstd, json and our own ValueErrors mean the same here

@@ -1,0 +1,227 @@
+"""Streaming-loader throughput beside two references measured in the same run, same samples.
+
+    .venv/bin/python benchmarks/bench_loader.py [--root /tmp/cnsv2-bench-loader] [--epochs 4] [--repeats 3]
+
+For each resolution (128 and 224 px) it builds, once, a dataset of 320 samples under
+``--root`` (tiny recipe, 10 shards of 32, png), then prints samples per second of
+
+* ``decode ceiling``: OpenCV decoding the two images of every sample in a tight loop, one
+  thread, bytes already in memory (no I/O, no container, no tensors);
+* ``webdataset``: the same samples written once to one tar per shard, read by webdataset
+  with the same decode and collation, through a DataLoader with W workers;
+* ``cnstrain``: ShardStream + StreamLoader with W workers (shuffled, CRCs checked);
+
+each over ``--epochs`` epochs with fresh workers per epoch (both loaders pay the same start
+cost). The machine may be shared: all runs are repeated in interleaved rounds and the best
+of each is shown, so a burst of load elsewhere hits every column alike. Every loader run happens in its own subprocess so its peak memory (main process, and
+the largest worker) is its own. A last block shows peak memory as the epoch grows 4 times
+(the same shards listed as 1 and as 4 sources): it should stay flat.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import resource
+import subprocess
+import sys
+import tarfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+BATCH = 32
+
+
+def build(root: Path, px: int) -> Path:
+    out = root / f"ds{px}"
+    if (out / "dataset.json").exists():
+        return out
+    from cnsdata.generate import generate
+    from cnsdata.recipe import load_data_recipe
+
+    overrides = {"camera": {"width": px, "height": px}, "output": {"num_shards": 10, "samples_per_shard": 32, "samples_per_scene": 4}}
+    generate(load_data_recipe(REPO / "recipes/data/tiny.toml", overrides), out, progress=False)
+    return out
+
+
+def raw_samples(ds: Path):
+    """(record, current bytes, desired bytes) per sample, per shard, in file order."""
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+    from cnsdata.manifest import read_manifest
+    from cnsdata.shards import iter_raw_groups
+
+    shards = []
+    for e in read_manifest(ds).shards:
+        rows = []
+        for rec, msgs, _ in iter_raw_groups(ds / "shards" / e.name):
+            rows.append((rec, CompressedImage.FromString(msgs["/current/image"]).data, CompressedImage.FromString(msgs["/desired/image"]).data))
+        shards.append(rows)
+    return shards
+
+
+def decode_ceiling(shards, repeats: int = 3) -> float:
+    import cv2
+
+    cv2.setNumThreads(1)
+    flat = [(np.frombuffer(c, np.uint8), np.frombuffer(d, np.uint8)) for rows in shards for _r, c, d in rows]
+    t = time.perf_counter()
+    for _ in range(repeats):
+        for c, d in flat:
+            cv2.imdecode(c, cv2.IMREAD_COLOR)
+            cv2.imdecode(d, cv2.IMREAD_COLOR)
+    return repeats * len(flat) / (time.perf_counter() - t)
+
+
+def write_tars(shards, out: Path) -> list[str]:
+    out.mkdir(parents=True, exist_ok=True)
+    urls = []
+    for k, rows in enumerate(shards):
+        path = out / f"shard-{k:05d}.tar"
+        urls.append(str(path))
+        if path.exists():
+            continue
+        with tarfile.open(path, "w") as tar:
+            for rec, cur, des in rows:
+                meta = {key: rec[key] for key in ("sample_id", "index", "split", "d_star", "label", "K")}
+                for ext, data in (("current.png", cur), ("desired.png", des), ("json", json.dumps(meta).encode())):
+                    info = tarfile.TarInfo(f"{rec['sample_id']}.{ext}")
+                    info.size = len(data)
+                    tar.addfile(info, io.BytesIO(data))
+    return urls
+
+
+# ------------------------------------------------------------------ one loader run (child)
+
+
+def _wds_decode(sample):
+    import cv2
+
+    meta = json.loads(sample["json"])
+    imgs = [cv2.imdecode(np.frombuffer(sample[k], np.uint8), cv2.IMREAD_COLOR).transpose(2, 0, 1)[::-1] for k in ("current.png", "desired.png")]
+    return imgs[0], imgs[1], meta
+
+
+def _wds_collate(samples):
+    import torch
+
+    n = len(samples)
+    h, w = samples[0][0].shape[1:]
+    cur, des = np.empty((n, 3, h, w), np.uint8), np.empty((n, 3, h, w), np.uint8)
+    for i, (c, d, _m) in enumerate(samples):
+        cur[i], des[i] = c, d
+    metas = [m for _c, _d, m in samples]
+    K = np.array([[[m["K"]["fx"], 0, m["K"]["cx"]], [0, m["K"]["fy"], m["K"]["cy"]], [0, 0, 1]] for m in metas], np.float32)
+    return {
+        "current": torch.from_numpy(cur),
+        "desired": torch.from_numpy(des),
+        "K": torch.from_numpy(K),
+        "label": torch.tensor([m["label"] for m in metas], dtype=torch.float32),
+        "d_star": torch.tensor([m["d_star"] for m in metas], dtype=torch.float32),
+        "sample_id": [m["sample_id"] for m in metas],
+    }
+
+
+def child(spec: dict) -> dict:
+    import torch
+    import webdataset as wds
+    from torch.utils.data import DataLoader
+
+    from cnstrain.data import LoaderConfig, ShardStream, StreamLoader
+
+    torch.set_num_threads(1)
+    workers, epochs = spec["workers"], spec["epochs"]
+    n = 0
+    t = time.perf_counter()  # imports above, start-up of workers and first reads below
+    if spec["kind"] == "webdataset":
+        ds = wds.WebDataset(spec["urls"], shardshuffle=False, empty_check=False).map(_wds_decode).batched(BATCH, collation_fn=_wds_collate)
+        for _ in range(epochs):
+            for batch in DataLoader(ds, batch_size=None, num_workers=workers):
+                n += len(batch["sample_id"])
+    else:
+        size = tuple(spec["size"]) if spec.get("size") else None
+        cfg = LoaderConfig(tuple(spec["datasets"]), batch_size=BATCH, image_size=size, seed=0)
+        loader = StreamLoader(ShardStream(cfg, split=None), num_workers=workers)
+        for _ in range(epochs):
+            for batch in loader:
+                n += len(batch["sample_id"])
+    wall = time.perf_counter() - t
+    mib = 1024.0  # ru_maxrss is in KiB on Linux
+    return {
+        "samples": n,
+        "rate": n / wall,
+        "main_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / mib,
+        "worker_mib": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / mib,
+    }
+
+
+def run_child(spec: dict) -> dict:
+    out = subprocess.run([sys.executable, __file__, "--child", json.dumps(spec)], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--root", default="/tmp/cnsv2-bench-loader")
+    p.add_argument("--epochs", type=int, default=4)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--child", help=argparse.SUPPRESS)
+    a = p.parse_args()
+    if a.child:
+        print(json.dumps(child(json.loads(a.child))))
+        return
+    import cv2
+    import torch
+
+    root = Path(a.root)
+    print(
+        f"machine: {os.cpu_count()} cores, torch {torch.__version__}, opencv {cv2.__version__}; batch {BATCH}, "
+        f"{a.epochs} epochs per run, best of {a.repeats} interleaved rounds"
+    )
+    for px in (128, 224):
+        ds = build(root, px)
+        shards = raw_samples(ds)
+        n = sum(len(r) for r in shards)
+        urls = write_tars(shards, root / f"tar{px}")
+        kb = sum(len(c) + len(d) for rows in shards for _r, c, d in rows) / n / 1e3
+        runs = {
+            ("webdataset (tar)", 1): {"kind": "webdataset", "urls": urls, "workers": 1},
+            ("cnstrain ShardStream", 1): {"kind": "cnstrain", "datasets": [str(ds)], "workers": 1},
+            ("webdataset (tar)", 2): {"kind": "webdataset", "urls": urls, "workers": 2},
+            ("cnstrain ShardStream", 2): {"kind": "cnstrain", "datasets": [str(ds)], "workers": 2},
+        }
+        if px == 224:
+            runs[("cnstrain, resized to 128", 2)] = {"kind": "cnstrain", "datasets": [str(ds)], "workers": 2, "size": [128, 128]}
+        best: dict = {}
+        ceiling = 0.0
+        for _ in range(a.repeats):  # interleaved, so load changes on a shared machine hit all alike
+            ceiling = max(ceiling, decode_ceiling(shards, repeats=1))
+            for key, spec in runs.items():
+                r = run_child(dict(spec, epochs=a.epochs))
+                if key not in best or r["rate"] > best[key]["rate"]:
+                    best[key] = r
+        print(f"\n{px} px: {n} samples, {kb:.1f} kB of png per pair; decode ceiling {ceiling:.0f} samples/s (1 thread)")
+        print(f"  {'loader':<26}{'workers':>8}{'samples/s':>11}{'x ceiling':>11}{'x wds':>8}{'main MiB':>10}{'worker MiB':>12}")
+        for (name, workers), r in best.items():
+            wds_rate = best.get(("webdataset (tar)", workers), {}).get("rate")
+            vs = f"{r['rate'] / wds_rate:>8.2f}" if wds_rate and "resized" not in name else f"{'':>8}"
+            print(
+                f"  {name:<26}{workers:>8}{r['rate']:>11.0f}{r['rate'] / ceiling:>11.2f}{vs}"
+                f"{r['main_mib']:>10.0f}{r['worker_mib']:>12.0f}"
+            )
+    ds = root / "ds224"
+    print("\npeak memory as the epoch grows (224 px, 2 workers, 1 epoch):")
+    for copies in (1, 4):
+        r = run_child({"kind": "cnstrain", "datasets": [str(ds)] * copies, "workers": 2, "epochs": 1})
+        print(f"  {r['samples']:>6} samples per epoch: main {r['main_mib']:.0f} MiB, largest worker {r['worker_mib']:.0f} MiB")
+
+
+if __name__ == "__main__":
+    main()
