@@ -1,6 +1,6 @@
 """Streaming-loader throughput beside two references measured in the same run, same samples.
 
-    .venv/bin/python benchmarks/bench_loader.py [--root /tmp/cnsv2-bench-loader] [--epochs 4] [--repeats 3]
+    .venv/bin/python benchmarks/bench_loader.py [--root /tmp/cnsv2-bench-loader] [--epochs 1] [--repeats 3] [--copies 10]
 
 For each resolution (128 and 224 px) it builds, once, a dataset of 320 samples under
 ``--root`` (tiny recipe, 10 shards of 32, png), then prints samples per second of
@@ -67,17 +67,19 @@ def raw_samples(ds: Path):
     return shards
 
 
-def decode_ceiling(shards, repeats: int = 3) -> float:
+def decode_ceiling(shards, repeats: int = 1) -> tuple[float, float]:
+    """(samples per second, CPU microseconds per sample) of decoding both images, 1 thread."""
     import cv2
 
     cv2.setNumThreads(1)
     flat = [(np.frombuffer(c, np.uint8), np.frombuffer(d, np.uint8)) for rows in shards for _r, c, d in rows]
-    t = time.perf_counter()
+    t, c0 = time.perf_counter(), time.process_time()
     for _ in range(repeats):
         for c, d in flat:
             cv2.imdecode(c, cv2.IMREAD_COLOR)
             cv2.imdecode(d, cv2.IMREAD_COLOR)
-    return repeats * len(flat) / (time.perf_counter() - t)
+    n = repeats * len(flat)
+    return n / (time.perf_counter() - t), (time.process_time() - c0) / n * 1e6
 
 
 def write_tars(shards, out: Path) -> list[str]:
@@ -129,6 +131,12 @@ def _wds_collate(samples):
     }
 
 
+def _cpu_seconds() -> float:
+    """CPU time of this process and its finished children (the DataLoader workers)."""
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def child(spec: dict) -> dict:
     import torch
     import webdataset as wds
@@ -139,6 +147,7 @@ def child(spec: dict) -> dict:
     torch.set_num_threads(1)
     workers, epochs = spec["workers"], spec["epochs"]
     n = 0
+    cpu0 = _cpu_seconds()
     t = time.perf_counter()  # imports above, start-up of workers and first reads below
     if spec["kind"] == "webdataset":
         ds = wds.WebDataset(spec["urls"], shardshuffle=False, empty_check=False).map(_wds_decode).batched(BATCH, collation_fn=_wds_collate)
@@ -157,6 +166,7 @@ def child(spec: dict) -> dict:
     return {
         "samples": n,
         "rate": n / wall,
+        "cpu_us": (_cpu_seconds() - cpu0) / n * 1e6,
         "main_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / mib,
         "worker_mib": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / mib,
     }
@@ -170,8 +180,9 @@ def run_child(spec: dict) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--root", default="/tmp/cnsv2-bench-loader")
-    p.add_argument("--epochs", type=int, default=4)
+    p.add_argument("--epochs", type=int, default=1)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--copies", type=int, default=10, help="list each dataset this many times per epoch (longer epochs)")
     p.add_argument("--child", help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.child:
@@ -183,7 +194,7 @@ def main() -> None:
     root = Path(a.root)
     print(
         f"machine: {os.cpu_count()} cores, torch {torch.__version__}, opencv {cv2.__version__}; batch {BATCH}, "
-        f"{a.epochs} epochs per run, best of {a.repeats} interleaved rounds"
+        f"{a.epochs} epochs per run, best of {a.repeats} interleaved rounds; load average {os.getloadavg()[0]:.1f}"
     )
     for px in (128, 224):
         ds = build(root, px)
@@ -192,29 +203,37 @@ def main() -> None:
         urls = write_tars(shards, root / f"tar{px}")
         kb = sum(len(c) + len(d) for rows in shards for _r, c, d in rows) / n / 1e3
         runs = {
-            ("webdataset (tar)", 1): {"kind": "webdataset", "urls": urls, "workers": 1},
-            ("cnstrain ShardStream", 1): {"kind": "cnstrain", "datasets": [str(ds)], "workers": 1},
-            ("webdataset (tar)", 2): {"kind": "webdataset", "urls": urls, "workers": 2},
-            ("cnstrain ShardStream", 2): {"kind": "cnstrain", "datasets": [str(ds)], "workers": 2},
+            ("cnstrain ShardStream", 0): {"kind": "cnstrain", "datasets": [str(ds)] * a.copies, "workers": 0},
+            ("webdataset (tar)", 1): {"kind": "webdataset", "urls": urls * a.copies, "workers": 1},
+            ("cnstrain ShardStream", 1): {"kind": "cnstrain", "datasets": [str(ds)] * a.copies, "workers": 1},
+            ("webdataset (tar)", 2): {"kind": "webdataset", "urls": urls * a.copies, "workers": 2},
+            ("cnstrain ShardStream", 2): {"kind": "cnstrain", "datasets": [str(ds)] * a.copies, "workers": 2},
         }
         if px == 224:
-            runs[("cnstrain, resized to 128", 2)] = {"kind": "cnstrain", "datasets": [str(ds)], "workers": 2, "size": [128, 128]}
+            runs[("cnstrain, resized to 128", 2)] = {"kind": "cnstrain", "datasets": [str(ds)] * a.copies, "workers": 2, "size": [128, 128]}
         best: dict = {}
-        ceiling = 0.0
+        ceiling, ceiling_cpu = 0.0, float("inf")
         for _ in range(a.repeats):  # interleaved, so load changes on a shared machine hit all alike
-            ceiling = max(ceiling, decode_ceiling(shards, repeats=1))
+            rate, cpu = decode_ceiling(shards)
+            ceiling, ceiling_cpu = max(ceiling, rate), min(ceiling_cpu, cpu)
             for key, spec in runs.items():
                 r = run_child(dict(spec, epochs=a.epochs))
                 if key not in best or r["rate"] > best[key]["rate"]:
                     best[key] = r
-        print(f"\n{px} px: {n} samples, {kb:.1f} kB of png per pair; decode ceiling {ceiling:.0f} samples/s (1 thread)")
-        print(f"  {'loader':<26}{'workers':>8}{'samples/s':>11}{'x ceiling':>11}{'x wds':>8}{'main MiB':>10}{'worker MiB':>12}")
+        print(
+            f"\n{px} px: {n} samples x {a.copies} per epoch, {kb:.1f} kB of png per pair; decode ceiling "
+            f"{ceiling:.0f} samples/s, {ceiling_cpu:.0f} CPU us/sample (1 thread)"
+        )
+        print(
+            f"  {'loader':<26}{'workers':>8}{'samples/s':>11}{'x ceiling':>11}{'x wds':>8}"
+            f"{'CPU us/s.':>11}{'decode share':>14}{'main MiB':>10}{'worker MiB':>12}"
+        )
         for (name, workers), r in best.items():
             wds_rate = best.get(("webdataset (tar)", workers), {}).get("rate")
             vs = f"{r['rate'] / wds_rate:>8.2f}" if wds_rate and "resized" not in name else f"{'':>8}"
             print(
                 f"  {name:<26}{workers:>8}{r['rate']:>11.0f}{r['rate'] / ceiling:>11.2f}{vs}"
-                f"{r['main_mib']:>10.0f}{r['worker_mib']:>12.0f}"
+                f"{r['cpu_us']:>11.0f}{ceiling_cpu / r['cpu_us']:>14.2f}{r['main_mib']:>10.0f}{r['worker_mib']:>12.0f}"
             )
     ds = root / "ds224"
     print("\npeak memory as the epoch grows (224 px, 2 workers, 1 epoch):")

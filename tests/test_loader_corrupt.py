@@ -54,3 +54,40 @@ def test_skip_corrupt_warns_counts_and_keeps_the_rest(dataset, tmp_path, workers
         seen = [i for b in loader for i in b["sample_id"]]
     assert sorted(seen) == sorted(good)
     assert loader.stats["corrupt_shards"] == 1 and loader.stats["skipped_samples"] == 8
+
+
+@pytest.fixture(scope="module")
+def undecodable(tmp_path_factory):
+    """A shard whose CRCs are fine but whose sample 2 carries an image that does not decode."""
+    import numpy as np
+
+    from cnsdata.geometry import Intrinsics
+    from cnsdata.manifest import Manifest, ShardEntry, add_shard
+    from cnsdata.shards import Sample, ShardWriter, encode_image
+
+    root = tmp_path_factory.mktemp("loader-undecodable") / "ds"
+    K = Intrinsics.canonical(16)
+    png = encode_image(np.zeros((16, 16, 3), np.uint8), "png")
+    with ShardWriter(root / "shards" / "shard-00000.mcap", {"recipe_hash": "x"}) as w:
+        for i in range(5):
+            w.add_scene("sc", {"scene_id": "sc"})
+            w.add(
+                Sample(
+                    index=i, sample_id=f"s{i}", scene_id="sc", split="train", d_star=1.0, label=np.zeros(6),
+                    T_world_des=np.eye(4), T_world_cur=np.eye(4), K=K, codec="png",
+                    desired_image=png, current_image=b"not a png" if i == 2 else png,
+                )
+            )
+    add_shard(root, ShardEntry("shard-00000.mcap", 5, w.sha256, 0), Manifest("offline", {}, "x", {}, "x", "x"))
+    return root
+
+
+def test_undecodable_image_fails_or_is_skipped_alone(undecodable):
+    with pytest.raises(ShardError, match="shard-00000.mcap.*sample 2"):
+        for _ in StreamLoader(ShardStream(LoaderConfig((str(undecodable),), batch_size=2), None)):
+            pass
+    loader = StreamLoader(ShardStream(LoaderConfig((str(undecodable),), batch_size=2, skip_corrupt=True), None), num_workers=2)
+    with pytest.warns(RuntimeWarning, match="sample 2"):
+        seen = [i for b in loader for i in b["sample_id"]]
+    assert sorted(seen) == ["s0", "s1", "s3", "s4"]
+    assert loader.stats["bad_samples"] == 1 and loader.stats["corrupt_shards"] == 0

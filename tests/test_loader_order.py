@@ -133,3 +133,13 @@ def test_apportion_and_blocks():
     for start, end, B, W in [(0, 10, 3, 2), (4, 10, 3, 3), (5, 5, 2, 2), (1, 17, 4, 1)]:
         got = sorted(p for w in range(W) for a, b in slot_blocks(start, end, B, w, W) for p in range(a, b))
         assert got == list(range(start, end))
+
+
+def test_slot_positions_invert_the_blocks():
+    from cnstrain.data.order import local_to_global, slot_positions
+
+    for start, end, B, W, R, r in [(0, 10, 3, 2, 1, 0), (4, 11, 2, 3, 3, 2), (1, 17, 4, 1, 2, 1)]:
+        for w in range(W):
+            want = [int(g) for a, b in slot_blocks(start, end, B, w, W) for g in local_to_global(np.arange(a, b), r, R)]
+            got = [int(g) for lo in range(0, 40, 7) for g in slot_positions(lo, lo + 7, start, end, B, w, W, r, R)]
+            assert got == want

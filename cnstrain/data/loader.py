@@ -35,7 +35,7 @@ from cnsdata.errors import ShardError, UserError
 from .augment import AugmentConfig, sample_rng
 from .decode import decode_sample
 from .mcap_read import read_pairs
-from .order import EpochPlan, apportion, epoch_end, local_to_global, rank_length, slot_blocks
+from .order import EpochPlan, apportion, epoch_end, local_to_global, num_blocks, rank_length, slot_blocks, slot_positions
 from .snapshot import Snapshot, take_snapshot
 
 STATE_FORMAT = "cnstrain.loader/1"
@@ -128,6 +128,7 @@ class ShardStream(IterableDataset):
     block               tuple[int, int]                  local [begin, end) positions covered
     skipped             int                              positions of the block skipped (corrupt)
     corrupt             list[(str, str)]                 (shard path, reason) first met (skip mode)
+    bad_samples         list[str]                        samples whose image did not decode (skip mode)
     ==================  ===============================  ===================================
     """
 
@@ -144,7 +145,7 @@ class ShardStream(IterableDataset):
         self.roots = [Path(d) for d in config.datasets]
         self.epoch = 0
         self.position = 0  # local: samples of this rank consumed in the current epoch
-        self.stats = {"corrupt_shards": 0, "skipped_samples": 0}
+        self.stats = {"corrupt_shards": 0, "skipped_samples": 0, "bad_samples": 0}
         self._corrupt_seen: set[str] = set()
         self._set_snapshot(self._take())
 
@@ -195,8 +196,7 @@ class ShardStream(IterableDataset):
 
     def batches_left(self) -> int:
         """Batches of the current epoch not yet consumed."""
-        B = self.config.batch_size
-        return len(slot_blocks(self.position, self._end(), B, 0, 1))
+        return num_blocks(self.position, self._end(), self.config.batch_size)
 
     def advance(self, batch: dict) -> None:
         """Record that the main process took ``batch``; the epoch rolls over after its last."""
@@ -209,6 +209,9 @@ class ShardStream(IterableDataset):
             )
         for path, reason in batch["corrupt"]:
             self._note_corrupt(path, reason)
+        for reason in batch["bad_samples"]:
+            self.stats["bad_samples"] += 1
+            warnings.warn(f"skipping a sample: {reason}", RuntimeWarning, stacklevel=2)
         self.position = end
         if self.position >= self._end():
             self.next_epoch()
@@ -259,9 +262,8 @@ class ShardStream(IterableDataset):
         info = get_worker_info()
         worker, workers = (0, 1) if info is None else (info.id, info.num_workers)
         epoch, start, end = self.epoch, self.position, self._end()
-        blocks = slot_blocks(start, end, self.config.batch_size, worker, workers)
-        reader = _SlotReader(self, self.plan(), epoch, blocks)
-        for begin, stop in blocks:
+        reader = _SlotReader(self, self.plan(), epoch, (start, end, self.config.batch_size, worker, workers))
+        for begin, stop in slot_blocks(start, end, self.config.batch_size, worker, workers):
             yield reader.batch(begin, stop)
 
 
@@ -273,21 +275,20 @@ class _SlotReader:
     or two of compressed payloads, whatever the dataset's size.
     """
 
-    def __init__(self, stream: ShardStream, plan: EpochPlan, epoch: int, blocks: list[tuple[int, int]]):
+    def __init__(self, stream: ShardStream, plan: EpochPlan, epoch: int, slot: tuple[int, int, int, int, int]):
         self.s, self.plan, self.epoch = stream, plan, epoch
         self.cfg = stream.config
-        R, r = stream.world_size, stream.rank
-        local = np.concatenate([np.arange(a, b) for a, b in blocks]) if blocks else np.zeros(0, np.int64)
-        self.mine = local_to_global(local, r, R)  # increasing global positions of this worker
-        self.mine_windows = plan.window_of(self.mine)
+        self.slot = slot  # (start, end, batch size, worker, workers): which positions are ours
         self.loaded: dict[int, dict[int, tuple | None]] = {}  # window -> global position -> payloads
         self.new_corrupt: list[tuple[str, str]] = []
+        self.new_bad: list[str] = []
         self.seen = set(stream._corrupt_seen)  # a copy: the main process counts via advance()
         self.size = self.cfg.image_size
         self.in_worker = get_worker_info() is not None
 
     def _load(self, w: int) -> None:
-        positions = self.mine[self.mine_windows == w]
+        lo, hi = int(self.plan.window_starts[w]), int(self.plan.window_starts[w + 1])
+        positions = slot_positions(lo, hi, *self.slot, self.s.rank, self.s.world_size)
         units, offs = self.plan.locate(positions)
         got: dict[int, tuple | None] = {}
         for u in np.unique(units):
@@ -350,9 +351,20 @@ class _SlotReader:
             if cfg.augment is not None:
                 rng = sample_rng(cfg.seed, self.epoch, unit.source, rec["index"], unit.occurrence)
             path = s.snapshot.shards[unit.source][unit.shard].path
-            K = decode_sample(rec, payloads, self.size, cfg.augment, rng, cur[i], des[i], path)
+            try:
+                K = decode_sample(rec, payloads, self.size, cfg.augment, rng, cur[i], des[i], path)
+            except ShardError as exc:  # an image that passed the CRC but does not decode
+                if not cfg.skip_corrupt:
+                    raise
+                self.new_bad.append(str(exc))
+                present[i] = None
+                continue
             present[i] = (p, (unit, rec, K))
-        return self._emit(present, [pair[0], pair[1]], begin, stop)
+        keep = [i for i, it in enumerate(present) if it is not None]
+        if len(keep) < n:  # each sample is decoded by one worker only, so this is consistent
+            present = [present[i] for i in keep]
+            pair = pair[:, keep]
+        return self._emit(present, [pair[0], pair[1]] if present else [], begin, stop)
 
     def _emit(self, present, images, begin, stop) -> dict:
         n = len(present)
@@ -363,6 +375,7 @@ class _SlotReader:
             H, W = self.size or (0, 0)
             cur = des = torch.zeros((0, 3, H, W), dtype=torch.uint8)
         corrupt, self.new_corrupt = self.new_corrupt, []
+        bad, self.new_bad = self.new_bad, []
         return {
             "current": cur,
             "desired": des,
@@ -378,6 +391,7 @@ class _SlotReader:
             "block": (begin, stop),
             "skipped": (stop - begin) - n,
             "corrupt": corrupt,
+            "bad_samples": bad,
         }
 
 
@@ -431,8 +445,10 @@ class StreamLoader:
 
     @property
     def stats(self) -> dict:
-        """Training metrics (skip mode): ``corrupt_shards``, the distinct shards skipped so far,
-        and ``skipped_samples``, the samples their manifests list (all splits); plus ``epoch``."""
+        """Training metrics (skip mode): ``corrupt_shards``, the distinct shards skipped so far;
+        ``skipped_samples``, the samples their manifests list (all splits, counted once);
+        ``bad_samples``, samples dropped because an image did not decode (each time); plus
+        ``epoch``."""
         return dict(self.stream.stats, epoch=self.stream.epoch)
 
     def state_dict(self) -> dict:

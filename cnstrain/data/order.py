@@ -18,6 +18,7 @@ into per-rank and per-worker pieces (:func:`slot_positions`).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Iterator
 
 import numpy as np
 
@@ -162,22 +163,32 @@ def epoch_end(length: int, batch_size: int, drop_last: bool) -> int:
     return (length // batch_size) * batch_size if drop_last else length
 
 
-def slot_blocks(start: int, end: int, batch_size: int, worker: int, num_workers: int) -> list[tuple[int, int]]:
-    """The batches of one DataLoader worker, as local [begin, end) ranges.
+def slot_blocks(start: int, end: int, batch_size: int, worker: int, num_workers: int) -> Iterator[tuple[int, int]]:
+    """The batches of one DataLoader worker, as local [begin, end) ranges, in order.
 
     Local positions are cut into blocks ``[k B, (k + 1) B)`` aligned at 0 (clipped to
     ``[start, end)``); block k goes to worker ``(k - start // B) % num_workers``. The
     DataLoader asks workers for batches round-robin, so the main process receives the blocks
     in order: the same sequence of batches for any number of workers.
     """
-    if start >= end:
-        return []
-    k0 = start // batch_size
-    k_end = -(-end // batch_size)
-    blocks = []
-    for k in range(k0 + worker, k_end, num_workers):
-        blocks.append((max(k * batch_size, start), min((k + 1) * batch_size, end)))
-    return blocks
+    for k in range(start // batch_size + worker, -(-end // batch_size), num_workers):
+        yield max(k * batch_size, start), min((k + 1) * batch_size, end)
+
+
+def num_blocks(start: int, end: int, batch_size: int) -> int:
+    """Batches left between local positions ``start`` and ``end``."""
+    return max(0, -(-end // batch_size) - start // batch_size) if start < end else 0
+
+
+def slot_positions(lo: int, hi: int, start: int, end: int, batch_size: int, worker: int, num_workers: int, rank: int, world_size: int) -> np.ndarray:
+    """The global positions in ``[lo, hi)`` (one window, say) that belong to this rank and
+    worker, in increasing order: the inverse of :func:`slot_blocks` + :func:`local_to_global`,
+    computed without listing the whole epoch."""
+    l0 = max(start, -(-(lo - rank) // world_size))
+    l1 = min(end, -(-(hi - rank) // world_size))
+    local = np.arange(l0, max(l0, l1), dtype=np.int64)
+    mine = (local // batch_size - start // batch_size) % num_workers == worker
+    return local_to_global(local[mine], rank, world_size)
 
 
 def local_to_global(local: np.ndarray, rank: int, world_size: int) -> np.ndarray:
