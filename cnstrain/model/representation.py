@@ -24,6 +24,10 @@ denominator does not depend on S, so no gradient flows through this choice.
 
 The kernel argument is computed as the integer (K (f + W16) - W16 (2 j + 1)) over 2 W16, so
 anchor-particle distances of exactly 1.5 g give kappa = 0 exactly, not a rounding residue.
+
+P is translation-equivariant exactly where the anchor windows a patch's matches reach are in
+view; near the border the denominator sums the kernel over the particles in view only, which
+depends on the patch position (docs/model.md).
 """
 
 from __future__ import annotations
@@ -51,6 +55,7 @@ def axis_kernel(n: int, K: int, dtype=torch.float32, device=None) -> torch.Tenso
 
 
 def _safe_inverse(den: torch.Tensor) -> torch.Tensor:
+    """1 / den where den > EMPTY_ANCHOR_EPS, else 0 (no division by zero, no NaN gradient)."""
     full = den > EMPTY_ANCHOR_EPS
     return torch.where(full, 1.0 / torch.where(full, den, torch.ones_like(den)), torch.zeros_like(den))
 
