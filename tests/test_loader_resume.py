@@ -140,3 +140,16 @@ def test_resume_rebuilds_the_checkpointed_epoch_not_the_grown_one(dataset, tmp_p
     got += [b["sample_id"] for b in resumed]
     assert got == reference
     assert resumed.epoch == 1 and len(resumed.stream.snapshot.shards[0]) == 4  # the next epoch sees all
+
+
+def test_state_refuses_a_changed_order(dataset):
+    import dataclasses
+
+    loader = StreamLoader(ShardStream(config(dataset), "train"))
+    take(loader, 1)
+    state = loader.state_dict()
+    for change in ({"window_shards": 3}, {"shuffle": False}, {"split": "val"}):
+        split = change.pop("split", "train")
+        other = StreamLoader(ShardStream(dataclasses.replace(config(dataset), **change), split))
+        with pytest.raises(Exception, match="saved with"):
+            other.load_state_dict(state)

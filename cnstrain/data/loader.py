@@ -152,8 +152,25 @@ class ShardStream(IterableDataset):
     # ------------------------------------------------------------------- epoch bookkeeping
 
     def _take(self, only=None) -> Snapshot:
+        """Snapshot the manifests. Under torch.distributed, rank 0 reads them and sends the
+        shard list to the others, so every rank builds the same epoch even while a live
+        manifest changes between their reads (all ranks reach an epoch boundary together)."""
         c = self.config
+        if only is None and self._shared_snapshot():
+            desc = [None]
+            if self.rank == 0:
+                snap = take_snapshot(self.roots, self.split, c.validate_crcs, c.skip_corrupt)
+                desc = [snap.describe()]
+            torch.distributed.broadcast_object_list(desc, src=0)
+            if self.rank == 0:
+                return snap
+            only = desc[0]
         return take_snapshot(self.roots, self.split, c.validate_crcs, c.skip_corrupt, only)
+
+    def _shared_snapshot(self) -> bool:
+        if self.world_size == 1 or not (torch.distributed.is_available() and torch.distributed.is_initialized()):
+            return False
+        return torch.distributed.get_world_size() == self.world_size and torch.distributed.get_rank() == self.rank
 
     def _set_snapshot(self, snap: Snapshot) -> None:
         self.snapshot = snap
@@ -233,15 +250,32 @@ class ShardStream(IterableDataset):
             "epoch": self.epoch,
             "position": self.position * self.world_size,  # global samples consumed
             "world_size": self.world_size,
+            "order": self._order_key(),
             "shards": self.snapshot.describe(),
             "stats": dict(self.stats),
+        }
+
+    def _order_key(self) -> dict:
+        """The settings besides the seed that shape an epoch's order."""
+        c = self.config
+        return {
+            "weights": None if c.weights is None else [float(w) for w in c.weights],
+            "epoch_samples": c.epoch_samples,
+            "window_shards": c.window_shards,
+            "shuffle": c.shuffle,
+            "drop_last": c.drop_last,
         }
 
     def load_state_dict(self, state: dict) -> None:
         """Continue exactly where ``state`` was taken: same epoch, same shard list, next sample."""
         if state.get("format") != STATE_FORMAT:
             raise UserError(f"loader state has format {state.get('format')!r}, expected {STATE_FORMAT!r}")
-        mine = {"seed": self.config.seed, "split": self.split, "datasets": [str(r) for r in self.roots]}
+        mine = {
+            "seed": self.config.seed,
+            "split": self.split,
+            "datasets": [str(r) for r in self.roots],
+            "order": self._order_key(),
+        }
         for key, value in mine.items():
             if state[key] != value:
                 raise UserError(f"loader state was saved with {key} = {state[key]!r}, this run has {value!r}")
