@@ -49,6 +49,9 @@ class DataConfig:
     """Colour jitter, noise and blur on training samples (seeded per sample; never on val)."""
     rescan_every: int = 0
     """Re-read live manifests every this many steps (0: at epoch boundaries only)."""
+    epoch_samples: int = 0
+    """Samples per epoch over all sources (0: the sources' size); with weights, each source
+    contributes its share of this."""
     skip_corrupt: bool = False
     """Skip corrupt shards with a warning and a counter instead of stopping."""
 
@@ -57,8 +60,8 @@ class DataConfig:
             raise ValueError("data.sources: at least one [[data.sources]] table is needed")
         if not 0 <= self.workers <= 64:
             raise ValueError(f"data.workers must be in [0, 64], got {self.workers}")
-        if self.rescan_every < 0:
-            raise ValueError(f"data.rescan_every must be >= 0, got {self.rescan_every}")
+        if self.rescan_every < 0 or self.epoch_samples < 0:
+            raise ValueError("data.rescan_every and data.epoch_samples must be >= 0")
 
 
 @dataclass(frozen=True)

@@ -165,6 +165,81 @@ def plot_losses(run_dir: Path) -> Path | None:
     return out
 
 
+class Streams:
+    """The training and validation data of a recipe, for one rank.
+
+    Training batches come from one :class:`~cnstrain.data.StreamLoader` epoch after epoch (its
+    state, saved in checkpoints, is epoch + position + the epoch's shard list). Validation
+    always reads the first ``val_batches`` batches of the val split in file order, so every
+    validation sees the same samples. With live sources and ``data.rescan_every`` > 0 the
+    manifests are re-read every that many steps (a new epoch starts there).
+    """
+
+    def __init__(self, recipe: TrainRecipe, rank: int, world_size: int):
+        from .data import AugmentConfig, LoaderConfig, ShardStream, StreamLoader
+
+        d = recipe.data
+        self.recipe, self.rank, self.world_size = recipe, rank, world_size
+        weights = tuple(s.weight for s in d.sources)
+        self.config = LoaderConfig(
+            datasets=tuple(s.path for s in d.sources),
+            weights=None if len(weights) == 1 else weights,
+            epoch_samples=d.epoch_samples or None,
+            batch_size=recipe.train.batch_size,
+            image_size=(recipe.model.image_size, recipe.model.image_size),
+            seed=recipe.train.seed,
+            augment=AugmentConfig() if d.augment else None,
+            skip_corrupt=d.skip_corrupt,
+        )
+        self._loader_cls, self._stream_cls = StreamLoader, ShardStream
+        self.train = StreamLoader(ShardStream(self.config, "train", rank, world_size), d.workers)
+        self._gen = None
+        self.live = any(s.live for s in d.sources)
+
+    def _epochs(self):
+        while True:
+            yield from self.train
+
+    def next_batch(self) -> dict:
+        if self._gen is None:
+            self._gen = self._epochs()
+        return next(self._gen)
+
+    def after_step(self, step: int) -> None:
+        every = self.recipe.data.rescan_every
+        if self.live and every and step % every == 0:
+            self.close()
+            self.train.stream.next_epoch()
+
+    def close(self) -> None:
+        if self._gen is not None:
+            self._gen.close()  # stops the DataLoader's workers
+            self._gen = None
+
+    def val_iter(self):
+        """A fresh iterator over the val split, or None when the data has no val samples."""
+        try:
+            stream = self._stream_cls(self.config.for_validation(), "val", self.rank, self.world_size)
+        except UserError:
+            return None
+        return iter(self._loader_cls(stream, 0))
+
+    @property
+    def epoch(self) -> int:
+        return self.train.epoch
+
+    @property
+    def corrupt_skipped(self) -> int:
+        return int(self.train.stats.get("corrupt_shards", 0))
+
+    def state_dict(self) -> dict:
+        return self.train.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.close()
+        self.train.load_state_dict(state)
+
+
 def _check_recipe(run_dir: Path, recipe: TrainRecipe, main: bool) -> None:
     path = run_dir / "recipe.json"
     if path.exists():
@@ -208,8 +283,6 @@ def validation_loss(model, loader_factory, recipe: TrainRecipe, device) -> dict 
 
 def fit(recipe: TrainRecipe, run_dir: str | Path, progress: bool = True) -> dict:
     """Train (or resume) ``recipe`` in ``run_dir``; returns a summary of the run."""
-    from .data_streams import Streams
-
     run_dir = Path(run_dir)
     t_cfg = recipe.train
     if t_cfg.threads:
@@ -251,7 +324,6 @@ def fit(recipe: TrainRecipe, run_dir: str | Path, progress: bool = True) -> dict
     from tqdm import tqdm
 
     bar = tqdm(total=t_cfg.steps, initial=step, unit="step", desc=recipe.name, disable=not (progress and dist.main), dynamic_ncols=True)
-    train_iter = streams.train_iter()
     params = model.trainable_parameters()
     model.train()
     t_window, samples_window = time.perf_counter(), 0
@@ -262,7 +334,7 @@ def fit(recipe: TrainRecipe, run_dir: str | Path, progress: bool = True) -> dict
         optimizer.zero_grad(set_to_none=True)
         sums = torch.zeros(3, dtype=torch.float64)
         for micro in range(t_cfg.grad_accum):
-            batch = _to(next(train_iter), device)
+            batch = _to(streams.next_batch(), device)
             sync = micro == t_cfg.grad_accum - 1 or dist.world_size == 1
             ctx = net.no_sync() if (not sync and hasattr(net, "no_sync")) else contextlib.nullcontext()
             with ctx:
@@ -270,7 +342,7 @@ def fit(recipe: TrainRecipe, run_dir: str | Path, progress: bool = True) -> dict
                     out = net(batch["current"], batch["desired"])
                 total, ln, ld = servo_loss(out, batch["label"])
                 scaler.scale(total / t_cfg.grad_accum).backward()
-            sums += torch.tensor([float(total), float(ln), float(ld)], dtype=torch.float64) / t_cfg.grad_accum
+            sums += torch.tensor([float(total.detach()), float(ln.detach()), float(ld.detach())], dtype=torch.float64) / t_cfg.grad_accum
             samples_window += batch["label"].shape[0] * dist.world_size
         scaler.unscale_(optimizer)
         if recipe.optim.grad_clip > 0:
@@ -280,7 +352,7 @@ def fit(recipe: TrainRecipe, run_dir: str | Path, progress: bool = True) -> dict
         scaler.step(optimizer)
         scaler.update()
         step += 1
-        streams.consumed(t_cfg.grad_accum)
+        streams.after_step(step)
         if dist.world_size > 1:
             import torch.distributed as tdist
 
@@ -327,6 +399,7 @@ def fit(recipe: TrainRecipe, run_dir: str | Path, progress: bool = True) -> dict
                 tdist.barrier()
         bar.update(1)
     bar.close()
+    streams.close()
     log.close()
     plot = plot_losses(run_dir) if dist.main else None
     if dist.main:
