@@ -73,8 +73,12 @@ class NeuralPolicy:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, **kwargs) -> "NeuralPolicy":
-        """A policy from a model saved by :func:`cnstrain.model.save_model` (UserError if the
-        file is missing or does not fit)."""
+        """A policy from a model saved by :func:`cnstrain.model.save_model`: the .safetensors
+        file, or a directory holding ``model.safetensors`` (a training checkpoint). UserError if
+        it is missing or does not fit. ``kwargs`` go to the constructor."""
+        path = Path(path)
+        if path.is_dir():
+            path = path / "model.safetensors"
         return cls(load_model(path, kwargs.get("device", "cpu")), **kwargs)
 
     def _tensor(self, rgb: np.ndarray) -> torch.Tensor:

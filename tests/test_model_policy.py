@@ -96,5 +96,7 @@ def test_from_checkpoint(model, tmp_path):
     pol = NeuralPolicy.from_checkpoint(path, hybrid=False)
     obs = observation(seed=7)
     np.testing.assert_allclose(pol.act(obs), NeuralPolicy(model, hybrid=False).act(obs), atol=1e-12)
+    from_dir = NeuralPolicy.from_checkpoint(tmp_path, hybrid=False)  # a checkpoint directory
+    np.testing.assert_allclose(from_dir.act(obs), pol.act(obs), atol=1e-12)
     with pytest.raises(UserError, match="no such model file"):
         NeuralPolicy.from_checkpoint(tmp_path / "missing.safetensors")
