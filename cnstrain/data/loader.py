@@ -370,9 +370,13 @@ class _SlotReader:
         n = len(present)
         # In a worker, the images go straight into shared memory: the DataLoader then passes
         # a handle to the main process instead of copying the pixels once more.
-        pair = torch.empty((2, n, 3, H, W), dtype=torch.uint8)
+        # (the same allocation torch's default_collate makes in workers: no copy at pickling).
+        proto = torch.empty(0, dtype=torch.uint8)
         if self.in_worker:
-            pair.share_memory_()
+            pair = proto.new(proto._typed_storage()._new_shared(2 * n * 3 * H * W, device=proto.device))
+            pair = pair.resize_(2, n, 3, H, W)
+        else:
+            pair = torch.empty((2, n, 3, H, W), dtype=torch.uint8)
         cur, des = pair[0].numpy(), pair[1].numpy()
         for i, (p, (unit, rec, payloads)) in enumerate(present):
             k = rec["K"]
