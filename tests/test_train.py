@@ -1,0 +1,168 @@
+"""cnstrain fit: bit-exact resumption after SIGKILL, checkpoint atomicity, recipe errors, AMP."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from cnsdata.errors import ConfigError, UserError
+from cnsdata.generate import generate
+from cnsdata.recipe import load_data_recipe
+from cnstrain.checkpoint import complete_checkpoints, latest_checkpoint
+from cnstrain.recipe import load_train_recipe
+from cnstrain.train import fit, lr_at, read_metrics
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY_P = ROOT / "recipes/train/tiny-P.toml"
+# A network small enough for tests: 32 px images (2 x 2 patches).
+SMALL = [
+    "model.image_size=32", "model.width=32", "model.depth=1", "model.heads=2", "model.matching_layers=['self','cross']",
+    "model.anchors=2", "model.fine_width=8", "model.controller_width=32", "model.controller_depth=1",
+    "train.batch_size=4", "train.log_every=1", "train.val_every=0", "train.threads=1", "schedule.warmup_steps=2",
+]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    d = tmp_path_factory.mktemp("data") / "tiny"
+    recipe = load_data_recipe(ROOT / "recipes/data/tiny.toml", {"output": {"num_shards": 2, "samples_per_shard": 8, "samples_per_scene": 4}, "camera": {"width": 32, "height": 32}})
+    generate(recipe, d, progress=False)
+    return d
+
+
+def overrides(dataset, *extra):
+    return SMALL + [f'data.sources=[{{path="{dataset}"}}]', *extra]
+
+
+def cli(run_dir, sets):
+    cmd = [sys.executable, "-m", "cnstrain", "fit", str(TINY_P), "--run-dir", str(run_dir), "--no-progress"]
+    for s in sets:
+        cmd += ["--set", s]
+    return cmd
+
+
+def final_state(run_dir):
+    ckpt = latest_checkpoint(run_dir)
+    return load_file(str(ckpt / "model.safetensors")), torch.load(ckpt / "optimizer.pt", weights_only=True)
+
+
+def losses(run_dir):
+    return [(r["step"], r["loss"], r["loss_norm"], r["loss_dir"]) for r in read_metrics(run_dir) if "loss" in r]
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_killed_and_resumed_run_matches_an_uninterrupted_one(dataset, tmp_path, workers):
+    steps = 8
+    sets = overrides(dataset, f"train.steps={steps}", "train.checkpoint_every=1", f"data.workers={workers}")
+    ref = tmp_path / "ref"
+    subprocess.run(cli(ref, sets), check=True, capture_output=True)
+    run = tmp_path / "run"
+    proc = subprocess.Popen(cli(run, sets), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not any(len(complete_checkpoints(run)) and latest_checkpoint(run).name >= "step-00000003" for _ in [0]):
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    killed_at = int(latest_checkpoint(run).name.split("-")[1])
+    assert 3 <= killed_at < steps
+    subprocess.run(cli(run, sets), check=True, capture_output=True)
+    assert losses(run) == losses(ref)
+    assert [s for s, *_ in losses(run)] == list(range(1, steps + 1))  # no duplicated rows
+    (w_run, o_run), (w_ref, o_ref) = final_state(run), final_state(ref)
+    assert w_run.keys() == w_ref.keys() and all(torch.equal(w_run[k], w_ref[k]) for k in w_ref)
+    for a, b in zip(o_run["state"].values(), o_ref["state"].values()):
+        assert all(torch.equal(a[k], b[k]) for k in b)
+
+
+def test_kill_during_checkpoint_writing_keeps_the_previous_one(dataset, tmp_path):
+    run = tmp_path / "run"
+    # A fresh process that dies (os._exit, no cleanup) in the middle of writing checkpoint 4.
+    script = f"""
+import os, sys, torch
+import cnstrain.checkpoint as ck
+from cnstrain.recipe import load_train_recipe
+from cnstrain.train import fit
+real = torch.save
+def dying_save(obj, path, *a, **k):
+    if "step-00000004" in str(path) and str(path).endswith("optimizer.pt"):
+        real(obj, path, *a, **k)
+        os._exit(9)
+    return real(obj, path, *a, **k)
+ck.torch.save = dying_save
+r = load_train_recipe({str(TINY_P)!r}, {overrides(dataset, 'train.steps=6', 'train.checkpoint_every=2')!r})
+fit(r, {str(run)!r}, progress=False)
+"""
+    p = subprocess.run([sys.executable, "-c", script], capture_output=True)
+    assert p.returncode == 9
+    assert latest_checkpoint(run).name == "step-00000002"
+    assert list((run / "checkpoints").glob(".tmp-*"))  # the half-written one is there, uncounted
+    # Resuming from it works and finishes the run.
+    subprocess.run(cli(run, overrides(dataset, "train.steps=6", "train.checkpoint_every=2")), check=True, capture_output=True)
+    assert latest_checkpoint(run).name == "step-00000006"
+    assert not list((run / "checkpoints").glob(".tmp-*"))
+
+
+def test_a_different_recipe_is_refused(dataset, tmp_path):
+    run = tmp_path / "run"
+    r = load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "train.checkpoint_every=2"))
+    fit(r, run, progress=False)
+    r2 = load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "train.checkpoint_every=2", "optim.lr=0.01", "model.width=64"))
+    with pytest.raises(UserError, match="differing keys: model.width, optim.lr"):
+        fit(r2, run, progress=False)
+
+
+@pytest.mark.parametrize(
+    "sets, words",
+    [
+        (["train.stpes=3"], ["unknown key 'train.stpes'"]),
+        (["train.amp='fp8'"], ["'train.amp'", "one of"]),
+        (["optim.lr=2.0"], ["optim.lr must be in (0, 1)"]),
+        (["model.representation='Q'"], ["representation"]),
+        (["data.sources=[]"], ["data.sources"]),
+    ],
+)
+def test_recipe_errors_name_the_key_and_the_file(sets, words):
+    with pytest.raises(ConfigError) as exc:
+        load_train_recipe(TINY_P, sets)
+    assert str(exc.value).startswith(str(TINY_P)) and all(w in str(exc.value) for w in words)
+
+
+def test_extends_inherits_and_cli_error_is_one_line(tmp_path):
+    r = load_train_recipe(ROOT / "recipes/train/tiny-S.toml")
+    assert r.model.representation == "S" and r.model.width == load_train_recipe(TINY_P).model.width
+    bad = tmp_path / "bad.toml"
+    bad.write_text('extends = "nowhere.toml"\n')
+    p = subprocess.run([sys.executable, "-m", "cnstrain", "fit", str(bad)], capture_output=True, text=True)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "nowhere.toml" in p.stderr
+
+
+def test_lr_schedule_is_warmup_then_cosine():
+    r = load_train_recipe(TINY_P, ["train.steps=100", "schedule.warmup_steps=10", "schedule.min_lr_ratio=0.1"])
+    lrs = [lr_at(s, r) for s in range(100)]
+    assert lrs[0] == pytest.approx(r.optim.lr / 10) and lrs[9] == pytest.approx(r.optim.lr)
+    assert all(a >= b for a, b in zip(lrs[9:], lrs[10:]))
+    assert lr_at(100, r) == pytest.approx(0.1 * r.optim.lr)
+
+
+def test_bf16_autocast_trains_on_the_cpu(dataset, tmp_path):
+    r = load_train_recipe(TINY_P, overrides(dataset, "train.steps=12", "train.amp='bf16'", "train.checkpoint_every=12", "optim.lr=0.003"))
+    fit(r, tmp_path / "run", progress=False)
+    rows = losses(tmp_path / "run")
+    assert all(torch.isfinite(torch.tensor(x[1])) for x in rows)
+    first, last = sum(x[1] for x in rows[:3]) / 3, sum(x[1] for x in rows[-3:]) / 3
+    assert last < first  # it learns (the 8 training samples are easy to fit)
+
+
+def test_fp16_needs_cuda(dataset, tmp_path):
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    r = load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "train.amp='fp16'"))
+    with pytest.raises(UserError, match="fp16"):
+        fit(r, tmp_path / "run", progress=False)
