@@ -109,10 +109,9 @@ class LoopConfig:
             raise ValueError(f"max_steps must be in [1, 100000], got {self.max_steps}")
         if not (self.stop_velocity >= 0):
             raise ValueError(f"stop_velocity must be non-negative, got {self.stop_velocity}")
-        if not (1 <= self.stop_patience <= self.max_steps):
-            raise ValueError(f"stop_patience must be in [1, max_steps], got {self.stop_patience}")
-        if not (1 <= self.lost_patience <= self.max_steps):
-            raise ValueError(f"lost_patience must be in [1, max_steps], got {self.lost_patience}")
+        if not (self.stop_patience >= 1 and self.lost_patience >= 1):
+            raise ValueError(f"stop_patience and lost_patience must be at least 1, got {self.stop_patience}, "
+                             f"{self.lost_patience}")
         if not (self.diverge_ratio > 0):
             raise ValueError(f"diverge_ratio must be positive, got {self.diverge_ratio}")
         if not (0 < self.success_translation <= 10):

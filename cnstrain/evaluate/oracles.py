@@ -77,7 +77,14 @@ class CanonicalOracle:
         x_c = K_can.normalized(p_c[inside])
         x_d = K_can.normalized(self._p_des[inside])
         X = np.concatenate([x_d, np.ones((len(x_d), 1))], axis=1) * (self._Z_des[inside, None] / obs.d_star)
-        ok, rvec, tvec = cv2.solvePnP(X, x_c, np.eye(3), None, flags=cv2.SOLVEPNP_SQPNP)
+        ok = False
+        for flags in (cv2.SOLVEPNP_SQPNP, cv2.SOLVEPNP_EPNP):  # SQPnP asserts on some near-degenerate sets
+            try:
+                ok, rvec, tvec = cv2.solvePnP(X, x_c, np.eye(3), None, flags=flags)
+            except cv2.error:
+                ok = False
+            if ok:
+                break
         if not ok:
             return None
         rvec, tvec = cv2.solvePnPRefineLM(X, x_c, np.eye(3), None, rvec, tvec)

@@ -13,8 +13,13 @@ from .policies import PolicySpec, build_policy
 _WORKER: dict = {}
 
 
-def _init_worker(spec: PolicySpec, width: int, height: int, engine: str) -> None:
+def _init_worker(spec: PolicySpec, width: int, height: int, engine: str, threads: int | None = None) -> None:
     from cnsdata.render import Renderer
+
+    if threads is not None:  # parallel workers: one OpenCV thread each, no oversubscription
+        import cv2
+
+        cv2.setNumThreads(threads)
 
     _WORKER.clear()
     _WORKER["policy"] = build_policy(spec)
@@ -47,7 +52,7 @@ def evaluate(spec: PolicySpec, bench: Benchmark, workers: int = 2, loop: LoopCon
         else:
             ctx = mp.get_context("spawn")
             with ctx.Pool(min(workers, len(args)), initializer=_init_worker,
-                          initargs=(spec, cam.width, cam.height, bench.recipe.renderer)) as pool:
+                          initargs=(spec, cam.width, cam.height, bench.recipe.renderer, 1)) as pool:
                 for r in pool.imap(_run_one, args):
                     results.append(r)
                     bar.update(1)

@@ -1,0 +1,93 @@
+"""``cnstrain eval`` end to end: outputs and their keys, 1 vs 2 workers give the same records,
+user errors are one line and exit 2, POLICY paths resolve to the latest complete checkpoint,
+and a (tiny, untrained) neural policy runs through the same loop."""
+
+import json
+
+import pytest
+import torch
+
+from cnsdata.errors import UserError
+from cnstrain.cli import main
+from cnstrain.evaluate import evaluate_policy
+from cnstrain.evaluate.bench import BenchCamera, BenchRecipe, LoopConfig, build_benchmark, write_manifest
+from cnstrain.evaluate.policies import resolve_model_path
+
+TIMING = {"act_seconds"}
+
+
+@pytest.fixture(scope="module")
+def manifest(tmp_path_factory):
+    bench = build_benchmark(BenchRecipe(name="t-cli", seed=7, episodes=2, camera=BenchCamera(64, 64)))
+    return write_manifest(bench, tmp_path_factory.mktemp("m") / "t-cli.json")
+
+
+def _records(res):
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in res["episodes"]]
+
+
+def test_eval_writes_results_and_is_independent_of_workers(manifest, tmp_path, capsys):
+    out = tmp_path / "oracle"
+    assert main(["eval", "--policy", "pbvs-oracle", "--bench", str(manifest), "--out", str(out),
+                 "--workers", "1", "--no-progress"]) == 0
+    assert "SR 2/2" in capsys.readouterr().out
+    res = json.loads((out / "results.json").read_text())
+    for key in ("success_rate", "success_rate_ci95", "te_mm", "re_deg", "steps", "fps"):
+        assert key in res["summary"]
+    assert res["summary"]["success_rate"] == 1.0 and len(res["episodes"]) == 2
+    for name in ("results.md", "trajectories-3d.png", "errors.png", "trajectories.npz"):
+        assert (out / name).stat().st_size > 0
+    assert "| pbvs-oracle | 2/2" in (out / "results.md").read_text()
+    two = evaluate_policy("pbvs-oracle", manifest, None, workers=2)
+    assert _records(two) == _records(res)
+    assert main(["eval", "--table", str(out)]) == 0
+    assert "| pbvs-oracle | t-cli | 2/2" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--policy", "no-such-policy", "--bench", "{m}", "--out", "{o}"], "not a policy name"),
+    (["--policy", "pbvs-oracle", "--out", "{o}"], "--bench is required"),
+    (["--policy", "pbvs-oracle", "--bench", "missing.json", "--out", "{o}"], "missing.json: no such benchmark manifest"),
+    (["--policy", "pbvs-oracle", "--bench", "{m}", "--out", "{o}", "--episodes", "0"], "--episodes must be at least 1"),
+    (["--table", "{o}"], "no results.json"),
+])
+def test_user_errors_are_one_line(manifest, tmp_path, capsys, argv, message):
+    argv = [a.format(m=manifest, o=tmp_path / "x") for a in argv]
+    assert main(["eval", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err and "Traceback" not in err
+
+
+def _tiny_model():
+    from cnstrain.model import CNSNet, ModelConfig
+
+    torch.manual_seed(0)
+    return CNSNet(ModelConfig(image_size=64, width=32, depth=1, heads=2, matching_layers=("self", "cross"),
+                              anchors=4, fine_width=8, controller_width=32, controller_depth=1)).eval()
+
+
+def test_policy_paths_resolve_to_the_latest_complete_checkpoint(tmp_path):
+    from cnstrain.model import save_model
+
+    run = tmp_path / "run"
+    with pytest.raises(UserError, match="no complete checkpoint"):
+        (run / "checkpoints").mkdir(parents=True)
+        resolve_model_path(str(run))
+    model = _tiny_model()
+    for step, complete in ((300, True), (400, False), (200, True)):
+        d = run / "checkpoints" / f"step-{step:08d}"
+        d.mkdir()
+        save_model(model, d / "model.safetensors")
+        if complete:
+            (d / "COMPLETE").write_text(f"{step}\n")
+    want = run / "checkpoints" / "step-00000300" / "model.safetensors"
+    assert resolve_model_path(str(run)) == want
+    assert resolve_model_path(str(want.parent)) == want
+    assert resolve_model_path(str(want)) == want
+
+    # The neural policy through the same loop (untrained: only that it runs and is recorded).
+    bench = build_benchmark(BenchRecipe(name="t-nn", seed=7, episodes=1, camera=BenchCamera(64, 64),
+                                        loop=LoopConfig(max_steps=4, stop_patience=1)))
+    res = evaluate_policy(str(run), bench, tmp_path / "nn", workers=1, hybrid=False, plots=False)
+    assert res["label"] == "cnsv2 run/step-00000300 (PBVS only)"
+    assert 1 <= res["episodes"][0]["steps"] <= 4 and res["summary"]["fps"] > 0
