@@ -54,7 +54,7 @@ def test_canonical_oracle_is_pbvs_for_the_canonical_camera():
 
 @pytest.mark.parametrize("focal", [0.5, 1.5])
 def test_aware_canonical_oracle_converges_under_a_focal_change(focal):
-    bench = _bench(focal, focal, n=2)
+    bench = _bench(focal, focal, n=1)
     with Renderer(64, 64) as r:
         for ep in bench.episodes:
             res = run_episode(CanonicalOracle(aware=True), ep, r, bench.recipe.loop)

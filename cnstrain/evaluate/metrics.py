@@ -51,5 +51,6 @@ def summarise(records: list[dict]) -> dict:
         "policy_calls": calls,
         "failed_steps": sum(r["failed_steps"] for r in records),
         "out_of_view_steps": sum(r.get("out_of_view_steps", 0) for r in records),
+        "episodes_out_of_view": sum(1 for r in records if r.get("out_of_view_steps", 0) > 0),
         "stop_reasons": dict(sorted(reasons.items())),
     }
