@@ -195,6 +195,7 @@ class Streams:
         self.train = StreamLoader(ShardStream(self.config, "train", rank, world_size), d.workers)
         self._gen = None
         self.live = any(s.live for s in d.sources)
+        self.source_samples = [0] * len(d.sources)
 
     def _epochs(self):
         while True:
@@ -203,7 +204,10 @@ class Streams:
     def next_batch(self) -> dict:
         if self._gen is None:
             self._gen = self._epochs()
-        return next(self._gen)
+        batch = next(self._gen)
+        for i, n in enumerate(torch.bincount(batch["source"], minlength=len(self.source_samples)).tolist()):
+            self.source_samples[i] += n
+        return batch
 
     def after_step(self, step: int) -> None:
         every = self.recipe.data.rescan_every
@@ -238,6 +242,50 @@ class Streams:
     def load_state_dict(self, state: dict) -> None:
         self.close()
         self.train.load_state_dict(state)
+
+
+def prepare_dagger(recipe: TrainRecipe) -> None:
+    """Create the DAgger dataset's (empty) manifest, so the loader can list the live source
+    before the first shard arrives."""
+    from cnsdata.dagger import _ensure_manifest, load_dagger_recipe
+
+    dg = recipe.dagger
+    if not any(Path(s.path).resolve() == Path(dg.out).resolve() and s.live for s in recipe.data.sources):
+        raise UserError(f"dagger.out {dg.out!r} must also be a [[data.sources]] entry with live = true")
+    data_recipe, settings = load_dagger_recipe(dg.recipe)
+    Path(dg.out).mkdir(parents=True, exist_ok=True)
+    _ensure_manifest(Path(dg.out), data_recipe, settings)
+
+
+def start_collectors(recipe: TrainRecipe, run_dir: Path) -> list:
+    """Start the DAgger collector processes beside the trainer (the paper's second sampling
+    process); they wait for the run's first checkpoint."""
+    import subprocess
+    import sys
+
+    dg = recipe.dagger
+    cmd = [sys.executable, "-m", "cnsdata", "dagger", "--run", str(run_dir), "--out", dg.out, "--recipe", dg.recipe,
+           "--workers", str(dg.workers)]
+    if dg.episodes:
+        cmd += ["--episodes", str(dg.episodes)]
+    run_dir.mkdir(parents=True, exist_ok=True)
+    log = open(run_dir / "dagger.log", "a")
+    return [(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), log)]
+
+
+def stop_collectors(collectors: list, grace_s: float = 10.0) -> None:
+    """Stop the collectors: at most their unfinished shards are lost."""
+    import signal
+
+    for proc, log in collectors:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(grace_s)
+            except Exception:
+                proc.kill()
+                proc.wait()
+        log.close()
 
 
 def _check_recipe(run_dir: Path, recipe: TrainRecipe, main: bool) -> None:
@@ -292,6 +340,9 @@ def fit(recipe: TrainRecipe, run_dir: str | Path, progress: bool = True) -> dict
     autocast_for(recipe, device)  # fail early on an impossible AMP mode
     _check_recipe(run_dir, recipe, dist.main)
 
+    if dist.main and recipe.dagger.enabled:
+        prepare_dagger(recipe)
+
     torch.manual_seed(t_cfg.seed)
     model = CNSNet(recipe.model).to(device)
     optimizer = torch.optim.AdamW(
@@ -326,6 +377,24 @@ def fit(recipe: TrainRecipe, run_dir: str | Path, progress: bool = True) -> dict
     bar = tqdm(total=t_cfg.steps, initial=step, unit="step", desc=recipe.name, disable=not (progress and dist.main), dynamic_ncols=True)
     params = model.trainable_parameters()
     model.train()
+    collectors = start_collectors(recipe, run_dir) if dist.main and recipe.dagger.enabled else []
+    try:
+        step, best_val, best_step = _loop(recipe, run_dir, dist, device, model, net, optimizer, scaler, streams, log, bar,
+                                          params, step, best_val, best_step)
+    finally:
+        stop_collectors(collectors)
+        streams.close()
+    bar.close()
+    log.close()
+    plot = plot_losses(run_dir) if dist.main else None
+    if dist.main:
+        print(f"cnstrain fit: {recipe.name} reached step {step}; run directory {run_dir}" + (f"; loss curves {plot}" if plot else ""))
+    return {"run_dir": str(run_dir), "step": step, "best_val": best_val, "best_step": best_step}
+
+
+def _loop(recipe, run_dir, dist, device, model, net, optimizer, scaler, streams, log, bar, params, step, best_val, best_step):
+    """Optimiser steps until ``train.steps``; returns (step, best_val, best_step)."""
+    t_cfg = recipe.train
     t_window, samples_window = time.perf_counter(), 0
     while step < t_cfg.steps:
         lr = lr_at(step, recipe)
@@ -370,6 +439,7 @@ def fit(recipe: TrainRecipe, run_dir: str | Path, progress: bool = True) -> dict
                 "samples_per_s": samples_window / max(now - t_window, 1e-9),
                 "epoch": streams.epoch,
                 "corrupt_shards_skipped": streams.corrupt_skipped,
+                "source_samples": list(streams.source_samples),
             }
             if t_cfg.amp == "fp16":
                 row["grad_scale"] = float(scaler.get_scale())
@@ -398,13 +468,7 @@ def fit(recipe: TrainRecipe, run_dir: str | Path, progress: bool = True) -> dict
 
                 tdist.barrier()
         bar.update(1)
-    bar.close()
-    streams.close()
-    log.close()
-    plot = plot_losses(run_dir) if dist.main else None
-    if dist.main:
-        print(f"cnstrain fit: {recipe.name} reached step {step}; run directory {run_dir}" + (f"; loss curves {plot}" if plot else ""))
-    return {"run_dir": str(run_dir), "step": step, "best_val": best_val, "best_step": best_step}
+    return step, best_val, best_step
 
 
 def configure_parser(p) -> None:
