@@ -1,0 +1,82 @@
+"""DAgger: a trainer and its collector together; shards from the trainer's own checkpoints,
+consumed by the trainer, never read unfinished, and sound after the collector is killed."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from cnsdata.generate import generate
+from cnsdata.manifest import read_manifest
+from cnsdata.recipe import load_data_recipe
+from cnsdata.shards import read_shard
+from cnsdata.validate import validate
+from cnstrain.recipe import load_train_recipe
+from cnstrain.train import fit, read_metrics
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = [
+    "model.image_size=32", "model.width=32", "model.depth=1", "model.heads=2", "model.matching_layers=['self','cross']",
+    "model.anchors=2", "model.fine_width=8", "model.controller_width=32", "model.controller_depth=1",
+    "train.batch_size=4", "train.log_every=1", "train.val_every=0", "train.threads=1", "schedule.warmup_steps=2",
+]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("dagger")
+    offline = tmp / "offline"
+    generate(load_data_recipe(ROOT / "recipes/data/tiny.toml", {"output": {"num_shards": 1, "samples_per_shard": 8, "samples_per_scene": 4},
+                                                                 "camera": {"width": 32, "height": 32}}), offline, progress=False)
+    recipe_file = tmp / "dagger.toml"
+    recipe_file.write_text((ROOT / "recipes/data/tiny-dagger.toml").read_text()
+                           .replace("width = 64", "width = 32").replace("height = 64", "height = 32")
+                           .replace("max_steps = 40", "max_steps = 6").replace("episodes_per_shard = 2", "episodes_per_shard = 1"))
+    dg = tmp / "dg"
+    sets = SMALL + [
+        f'data.sources=[{{path="{offline}"}}, {{path="{dg}", live=true}}]',
+        f'dagger.out="{dg}"', f'dagger.recipe="{recipe_file}"',
+        "train.steps=160", "train.checkpoint_every=10", "data.rescan_every=10", "data.epoch_samples=16",
+    ]
+    run = tmp / "run"
+    fit(load_train_recipe(ROOT / "recipes/train/tiny-P-dagger.toml", sets), run, progress=False)
+    return {"run": run, "dg": dg, "recipe": recipe_file}
+
+
+def test_collector_shards_come_from_the_trainers_checkpoints_and_are_consumed(trained):
+    m = read_manifest(trained["dg"])
+    assert m.kind == "dagger" and m.shards, (trained["run"] / "dagger.log").read_text()[-2000:]
+    steps = {e.extra["checkpoint_step"] for e in m.shards}
+    assert steps and all(s % 10 == 0 and 10 <= s <= 160 for s in steps)
+    for e in m.shards:
+        for s in read_shard(trained["dg"] / "shards" / e.name, decode_images=False):
+            assert s.episode["checkpoint_step"] == e.extra["checkpoint_step"]
+            assert 0.0 <= s.episode["beta"] <= 1.0
+    # The trainer took DAgger samples (source 1) once shards were listed.
+    last = [r for r in read_metrics(trained["run"]) if "source_samples" in r][-1]
+    assert last["source_samples"][1] > 0 and last["source_samples"][0] > 0
+    assert validate(trained["dg"], workers=1)["ok"]
+
+
+def test_killing_the_collector_loses_at_most_its_unfinished_shard(trained):
+    dg, run = trained["dg"], trained["run"]
+    before = {e.name: e.sha256 for e in read_manifest(dg).shards}
+    cmd = [sys.executable, "-m", "cnsdata", "dagger", "--run", str(run), "--out", str(dg), "--recipe", str(trained["recipe"])]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 90
+    while time.time() < deadline and len(read_manifest(dg).shards) < len(before) + 1:
+        time.sleep(0.1)
+    time.sleep(0.3)  # most likely in the middle of the next shard
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    after = read_manifest(dg)
+    assert len(after.shards) > len(before)
+    assert all(after.shard(n).sha256 == sha for n, sha in before.items())  # nothing lost or changed
+    result = validate(dg, workers=1)
+    assert result["ok"], result["problems"]
+    assert all(w["shard"].endswith(".partial") for w in result["warnings"])
