@@ -3,7 +3,9 @@
     .venv/bin/python benchmarks/bench_loader.py [--root /tmp/cnsv2-bench-loader] [--epochs 1] [--repeats 3] [--copies 10]
 
 For each resolution (128 and 224 px) it builds, once, a dataset of 320 samples under
-``--root`` (tiny recipe, 10 shards of 32, png), then prints samples per second of
+``--root`` (tiny recipe, 10 shards of 32, png) and lists it ``--copies`` times per epoch (the
+same shards as several sources, so an epoch is long enough that starting workers does not
+dominate). Then it prints samples per second of
 
 * ``decode ceiling``: OpenCV decoding the two images of every sample in a tight loop, one
   thread, bytes already in memory (no I/O, no container, no tensors);
@@ -12,10 +14,12 @@ For each resolution (128 and 224 px) it builds, once, a dataset of 320 samples u
 * ``cnstrain``: ShardStream + StreamLoader with W workers (shuffled, CRCs checked);
 
 each over ``--epochs`` epochs with fresh workers per epoch (both loaders pay the same start
-cost). The machine may be shared: all runs are repeated in interleaved rounds and the best
-of each is shown, so a burst of load elsewhere hits every column alike. Every loader run happens in its own subprocess so its peak memory (main process, and
-the largest worker) is its own. A last block shows peak memory as the epoch grows 4 times
-(the same shards listed as 1 and as 4 sources): it should stay flat.
+cost). Beside wall-clock rates it prints CPU microseconds per sample (main process plus
+workers) and the decode share (ceiling CPU / loader CPU): on a shared machine the CPU
+figures are the steadier ones. All runs are repeated in interleaved rounds and the best of
+each is shown, so a burst of load elsewhere hits every column alike. Every loader run
+happens in its own subprocess so its peak memory (main process, and the largest worker) is
+its own. A last block shows peak memory as the epoch grows 4 times: it should stay flat.
 """
 
 from __future__ import annotations
