@@ -89,6 +89,8 @@ class LoaderConfig:
             raise ValueError(f"loader.epoch_samples must be >= 1, got {self.epoch_samples}")
         if self.batch_size < 1:
             raise ValueError(f"loader.batch_size must be >= 1, got {self.batch_size}")
+        if self.seed < 0:
+            raise ValueError(f"loader.seed must be >= 0, got {self.seed}")
         if self.window_shards < 1:
             raise ValueError(f"loader.window_shards must be >= 1, got {self.window_shards}")
         if self.image_size is not None and (len(self.image_size) != 2 or min(self.image_size) < 1):
@@ -442,26 +444,20 @@ class StreamLoader:
     epoch's snapshot) is made per epoch; workers are never persistent.
     """
 
-    def __init__(self, stream: ShardStream, num_workers: int = 0, pin_memory: bool = False, prefetch_factor: int | None = None):
+    def __init__(self, stream: ShardStream, num_workers: int = 0, **dataloader_kwargs):
+        for key in ("batch_size", "persistent_workers", "sampler", "batch_sampler", "shuffle", "collate_fn", "drop_last"):
+            if key in dataloader_kwargs:
+                raise ValueError(f"StreamLoader sets {key} itself (the stream batches, orders and resumes)")
         self.stream = stream
         self.num_workers = int(num_workers)
-        self.pin_memory = pin_memory
-        self.prefetch_factor = prefetch_factor
+        self.dataloader_kwargs = dataloader_kwargs  # pin_memory, prefetch_factor, timeout, ...
 
     def __len__(self) -> int:
         return self.stream.batches_left()
 
     def __iter__(self) -> Iterator[dict]:
-        kw = {}
-        if self.num_workers > 0 and self.prefetch_factor is not None:
-            kw["prefetch_factor"] = self.prefetch_factor
         dl = DataLoader(
-            self.stream,
-            batch_size=None,
-            num_workers=self.num_workers,
-            pin_memory=self.pin_memory,
-            persistent_workers=False,
-            **kw,
+            self.stream, batch_size=None, num_workers=self.num_workers, persistent_workers=False, **self.dataloader_kwargs
         )
         it = iter(dl)
         try:
@@ -488,6 +484,10 @@ class StreamLoader:
         ``bad_samples``, samples dropped because an image did not decode (each time); plus
         ``epoch``."""
         return dict(self.stream.stats, epoch=self.stream.epoch)
+
+    def rewind(self) -> None:
+        """Back to the start of the current epoch (for a validation pass that was cut short)."""
+        self.stream.position = 0
 
     def state_dict(self) -> dict:
         return self.stream.state_dict()
