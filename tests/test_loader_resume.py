@@ -52,7 +52,7 @@ def take(loader, n):
     return out
 
 
-@pytest.mark.parametrize("workers", [0, 2])
+@pytest.mark.parametrize("workers", [(0, 0, 0), (2, 2, 2), (0, 2, 0)])  # per leg of the run
 def test_resume_twice_in_one_epoch_gives_the_remainder(dataset, workers):
     cfg = config(dataset)
     reference_stream = ShardStream(cfg, "train")
@@ -62,8 +62,8 @@ def test_resume_twice_in_one_epoch_gives_the_remainder(dataset, workers):
 
     got, state = [], None
     # a killed run after 2 batches, another after 2 more in the same epoch, then the rest
-    for stop_after in (2, 2, None):
-        loader = StreamLoader(ShardStream(cfg, "train"), num_workers=workers)
+    for stop_after, leg_workers in zip((2, 2, None), workers):
+        loader = StreamLoader(ShardStream(cfg, "train"), num_workers=leg_workers)
         if state is not None:
             loader.load_state_dict(roundtrip(state))
         if stop_after is None:
