@@ -72,3 +72,10 @@ def test_flipped_bytes_are_errors_or_harmless(shard, tmp_path):
         else:
             assert got == truth, f"byte {at} changed the samples silently"
     assert errors > 10
+
+
+def test_records_only(shard):
+    ref = reference(shard)
+    found, count = read_pairs(shard, images=False)
+    assert count == 7 and [found[i][0] for i in range(count)] == [r for r, _ in ref]
+    assert all(found[i][1] == (None, None) for i in range(count))

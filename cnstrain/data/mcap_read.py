@@ -46,8 +46,9 @@ def _decompress(kind: str, data: memoryview, size: int) -> bytes:
 
 
 class _Walker:
-    def __init__(self, want, validate_crcs: bool):
+    def __init__(self, want, validate_crcs: bool, images: bool = True):
         self.want, self.validate = want, validate_crcs
+        self.last_slot = 2 if images else 0  # keep payloads of TOPICS slots up to this one
         self.topic_slot: dict[int, int] = {}  # channel id -> TOPICS slot, or -1 for others
         self.count = -1  # index of the current sample (a group of messages with one log_time)
         self.time = None
@@ -58,7 +59,7 @@ class _Walker:
         """Walk the records in ``buf[start:end]``; True once the data-end record is met.
         The message branch is inlined: it runs a dozen times per sample."""
         unpack_record, unpack_message = _record.unpack_from, _message.unpack_from
-        topic_slot, want = self.topic_slot, self.want
+        topic_slot, want, last_slot = self.topic_slot, self.want, self.last_slot
         pos = start
         while pos < end:
             if pos + 9 > end:
@@ -79,7 +80,7 @@ class _Walker:
                     slot = topic_slot.get(cid)
                     if slot is None:
                         raise ValueError(f"message on channel {cid} before its channel record")
-                    if slot >= 0:
+                    if 0 <= slot <= last_slot:
                         self.group[slot] = bytes(buf[body + 22 : pos])
             elif op == OP_CHANNEL:
                 cid = _u16.unpack_from(buf, body)[0]
@@ -104,11 +105,11 @@ class _Walker:
         return False
 
 
-def read_pairs(path: str | Path, want: set[int] | None = None, validate_crcs: bool = True):
+def read_pairs(path: str | Path, want: set[int] | None = None, validate_crcs: bool = True, images: bool = True):
     """Read one shard: ``(found, count)`` where ``found[i] = (record, (current, desired))``
     for each wanted sample position i (file order; all when ``want`` is None), ``record`` the
-    parsed ``/sample`` JSON and the images their ``foxglove.CompressedImage`` payloads, and
-    ``count`` the number of samples in the file."""
+    parsed ``/sample`` JSON and the images their ``foxglove.CompressedImage`` payloads (None
+    with ``images=False``), and ``count`` the number of samples in the file."""
     path = Path(path)
     try:
         with open(path, "rb") as f:
@@ -120,14 +121,14 @@ def read_pairs(path: str | Path, want: set[int] | None = None, validate_crcs: bo
                 try:
                     if buf[:8] != MAGIC:
                         raise ValueError("no MCAP magic")
-                    w = _Walker(want, validate_crcs)
+                    w = _Walker(want, validate_crcs, images)
                     if not w.records(buf, 8, len(buf)):
                         raise ValueError("no data-end record (truncated file)")
                 finally:
                     buf.release()
         found = {}
         for i, (rec, cur, des) in w.found.items():
-            if rec is None or cur is None or des is None:
+            if rec is None or (images and (cur is None or des is None)):
                 missing = [t for t, v in zip(TOPICS, (rec, cur, des)) if v is None]
                 raise ValueError(f"sample {i} has no {', '.join(missing)} message")
             found[i] = (json.loads(rec), (cur, des))

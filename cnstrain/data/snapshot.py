@@ -7,8 +7,8 @@ the number of workers. Only shards listed in a manifest are read, and a manifest
 finished shards.
 
 Splits live in each sample's record, not in the manifest, so filtering by split reads the
-``/sample`` records of every shard once (zstd decompression, no image decoding); the result
-is cached per (file, sha256) for the life of the process.
+``/sample`` records of every shard once (zstd decompression and the CRC check, no image
+decoding); the result is cached per (file, sha256) for the life of the process.
 """
 
 from __future__ import annotations
@@ -68,18 +68,13 @@ def split_offsets(path: Path, sha256: str, samples: int, split: str | None, vali
 
 
 def _read_splits(path: Path, validate_crcs: bool) -> list[str]:
-    import json
+    from .mcap_read import read_pairs
 
-    from mcap.reader import make_reader
-
+    found, count = read_pairs(path, None, validate_crcs, images=False)
     try:
-        with open(path, "rb") as f:
-            reader = make_reader(f, validate_crcs=validate_crcs)
-            return [json.loads(m.data)["split"] for _s, _c, m in reader.iter_messages(topics=["/sample"], log_time_order=False)]
-    except FileNotFoundError:
-        raise ShardError("shard file is missing", path) from None
-    except Exception as exc:  # mcap, zstd, json and struct errors all mean the same here
-        raise ShardError(f"corrupt shard ({type(exc).__name__}: {exc})", path) from None
+        return [found[i][0]["split"] for i in range(count)]
+    except KeyError as exc:
+        raise ShardError(f"a /sample record has no {exc.args[0]!r}", path) from None
 
 
 def take_snapshot(
