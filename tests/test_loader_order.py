@@ -77,10 +77,11 @@ def test_batch_holds_decoded_images_and_labels(dataset):
         assert batch["index"][i].item() == s.index and batch["split"][i] == "train"
 
 
-def test_workers_give_the_same_batches(dataset):
+@pytest.mark.parametrize("workers", [2, 3])
+def test_workers_give_the_same_batches(dataset, workers):
     root, _ = dataset
-    cfg = LoaderConfig((str(root),), batch_size=3, seed=3)
-    assert run_epoch(ShardStream(cfg, None), workers=2) == run_epoch(ShardStream(cfg, None), workers=0)
+    cfg = LoaderConfig((str(root),), batch_size=3, seed=3)  # 32 samples: 11 batches, uneven over workers
+    assert run_epoch(ShardStream(cfg, None), workers=workers) == run_epoch(ShardStream(cfg, None), workers=0)
 
 
 @pytest.mark.parametrize("world", [2, 3])
