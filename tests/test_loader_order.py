@@ -77,6 +77,7 @@ def test_batch_holds_decoded_images_and_labels(dataset):
         assert batch["index"][i].item() == s.index and batch["split"][i] == "train"
 
 
+@pytest.mark.filterwarnings("ignore:This DataLoader will create")  # 3 workers on 2 cores
 @pytest.mark.parametrize("workers", [2, 3])
 def test_workers_give_the_same_batches(dataset, workers):
     root, _ = dataset
