@@ -80,9 +80,15 @@ class EpisodeResult:
     velocities: np.ndarray = field(default=None, repr=False)
     """[steps, 6] policy outputs (gain 1)."""
 
+    @property
+    def path_ratio(self) -> float:
+        """Length of the camera path over the initial distance to the goal (1: a straight line)."""
+        length = float(np.sum(np.linalg.norm(np.diff(self.positions, axis=0), axis=1)))
+        return length / max(self.initial_te_mm / 1e3, 1e-12)
+
     def record(self) -> dict:
         """The JSON record (no trajectory)."""
-        return {"index": self.index, "scene_id": self.scene_id, "d_star": self.d_star, "success": self.success,
+        return {"path_ratio": self.path_ratio, "index": self.index, "scene_id": self.scene_id, "d_star": self.d_star, "success": self.success,
                 "stop_reason": self.stop_reason, "steps": self.steps, "te_mm": self.te_mm, "re_deg": self.re_deg,
                 "initial_te_mm": self.initial_te_mm, "initial_re_deg": self.initial_re_deg,
                 "act_seconds": self.act_seconds, "failed_steps": self.failed_steps,

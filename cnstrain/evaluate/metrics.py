@@ -46,6 +46,7 @@ def summarise(records: list[dict]) -> dict:
         "te_mm": {"success": mean_std(r["te_mm"] for r in ok), "all": mean_std(r["te_mm"] for r in records)},
         "re_deg": {"success": mean_std(r["re_deg"] for r in ok), "all": mean_std(r["re_deg"] for r in records)},
         "steps": {"success": mean_std(r["steps"] for r in ok), "all": mean_std(r["steps"] for r in records)},
+        "path_ratio": mean_std(r["path_ratio"] for r in records if "path_ratio" in r),
         "converged_seconds": mean_std(r["steps"] * r.get("dt", 0.02) for r in ok),
         "fps": calls / act_s if act_s > 0 else None,
         "policy_calls": calls,
