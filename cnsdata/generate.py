@@ -115,11 +115,12 @@ class _TimedRenderer:
 class ShardBuilder:
     """Owns one renderer and the loaded catalog; builds shards of one recipe in a process."""
 
-    def __init__(self, recipe: DataRecipe):
+    def __init__(self, recipe: DataRecipe, revision: str | None = None):
         from .catalog import load_catalog
         from .render import Renderer
 
         self.recipe = recipe
+        self.revision = revision or git_revision()
         self.catalog = load_catalog(recipe.scene.catalog)
         self.renderer = Renderer(recipe.camera.width, recipe.camera.height, engine=recipe.renderer)
 
@@ -132,7 +133,7 @@ class ShardBuilder:
             "recipe_hash": r.hash,
             "recipe_name": r.name,
             "package_version": __version__,
-            "git_revision": git_revision(),
+            "git_revision": self.revision,
             "renderer": self.renderer.name,
             "library_versions": ",".join(f"{a}={b}" for a, b in sorted(library_versions().items())),
             "seed": str(r.seed),
@@ -219,18 +220,20 @@ class ShardBuilder:
 _BUILDERS: dict[str, ShardBuilder] = {}
 
 
-def build_shard(recipe_dict: dict, k: int, out_dir: str) -> tuple[dict, dict]:
+def build_shard(recipe_dict: dict, k: int, out_dir: str, revision: str | None = None) -> tuple[dict, dict]:
     """Build shard k of a recipe (a plain function, so process pools and Ray can call it).
 
-    The builder (renderer + catalog) is cached per process and recipe.
+    ``revision`` is the git revision recorded in the shard (the coordinating process reads it
+    once, so all shards of one build agree). The builder (renderer + catalog) is cached per
+    process and recipe.
     """
     recipe = recipe_from_dict(recipe_dict)
     builder = _BUILDERS.get(recipe.hash)
-    if builder is None:
+    if builder is None or builder.revision != (revision or builder.revision):
         for old in _BUILDERS.values():
             old.close()
         _BUILDERS.clear()
-        builder = _BUILDERS[recipe.hash] = ShardBuilder(recipe)
+        builder = _BUILDERS[recipe.hash] = ShardBuilder(recipe, revision)
     entry, stats = builder.build(k, Path(out_dir))
     return dataclasses.asdict(entry), dataclasses.asdict(stats)
 
@@ -304,7 +307,8 @@ def generate(
     )
     totals = ShardStats()
     t0 = time.perf_counter()
-    args = [(recipe.to_dict(), k, str(out_dir)) for k in pending]
+    revision = git_revision()  # once per build: every shard of it records the same revision
+    args = [(recipe.to_dict(), k, str(out_dir), revision) for k in pending]
     for entry_d, stats_d in _run(args, workers, engine, ray_address):
         manifest = add_shard(out_dir, ShardEntry(**entry_d))
         s = ShardStats(**stats_d)
