@@ -30,12 +30,11 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from cnsdata.errors import ShardError, UserError
+from cnsdata.errors import UserError
 
-from .augment import AugmentConfig, sample_rng
-from .decode import decode_sample
-from .mcap_read import read_pairs
-from .order import EpochPlan, apportion, epoch_end, local_to_global, num_blocks, rank_length, slot_blocks, slot_positions
+from .augment import AugmentConfig
+from .order import EpochPlan, apportion, epoch_end, num_blocks, rank_length, slot_blocks
+from .reader import SlotReader
 from .snapshot import Snapshot, take_snapshot
 
 STATE_FORMAT = "cnstrain.loader/1"
@@ -298,141 +297,9 @@ class ShardStream(IterableDataset):
         info = get_worker_info()
         worker, workers = (0, 1) if info is None else (info.id, info.num_workers)
         epoch, start, end = self.epoch, self.position, self._end()
-        reader = _SlotReader(self, self.plan(), epoch, (start, end, self.config.batch_size, worker, workers))
+        reader = SlotReader(self, self.plan(), epoch, (start, end, self.config.batch_size, worker, workers))
         for begin, stop in slot_blocks(start, end, self.config.batch_size, worker, workers):
             yield reader.batch(begin, stop)
-
-
-class _SlotReader:
-    """Reads the samples of one worker's blocks, a window of shards at a time.
-
-    A window's samples of this worker are read (undecoded) in one sequential pass over each
-    of its shards, held until their blocks are emitted, then released: memory is a window
-    or two of compressed payloads, whatever the dataset's size.
-    """
-
-    def __init__(self, stream: ShardStream, plan: EpochPlan, epoch: int, slot: tuple[int, int, int, int, int]):
-        self.s, self.plan, self.epoch = stream, plan, epoch
-        self.cfg = stream.config
-        self.slot = slot  # (start, end, batch size, worker, workers): which positions are ours
-        self.loaded: dict[int, dict[int, tuple | None]] = {}  # window -> global position -> payloads
-        self.new_corrupt: list[tuple[str, str]] = []
-        self.new_bad: list[str] = []
-        self.seen = set(stream._corrupt_seen)  # a copy: the main process counts via advance()
-        self.size = self.cfg.image_size
-        self.in_worker = get_worker_info() is not None
-
-    def _load(self, w: int) -> None:
-        lo, hi = int(self.plan.window_starts[w]), int(self.plan.window_starts[w + 1])
-        positions = slot_positions(lo, hi, *self.slot, self.s.rank, self.s.world_size)
-        units, offs = self.plan.locate(positions)
-        got: dict[int, tuple | None] = {}
-        for u in np.unique(units):
-            unit = self.plan.units[u]
-            ref = self.s.snapshot.shards[unit.source][unit.shard]
-            want = {int(o): int(p) for o, p in zip(offs[units == u], positions[units == u])}
-            try:
-                found = self._read(ref, want)
-            except ShardError as exc:
-                if not self.cfg.skip_corrupt:
-                    raise
-                if str(ref.path) not in self.seen:
-                    self.seen.add(str(ref.path))
-                    self.new_corrupt.append((str(ref.path), str(exc)))
-                found = {p: None for p in want.values()}
-            for p, payload in found.items():
-                got[p] = None if payload is None else (unit,) + payload
-        self.loaded[w] = got
-
-    def _read(self, ref, want: dict[int, int]) -> dict[int, tuple]:
-        found, count = read_pairs(ref.path, set(want), self.cfg.validate_crcs)
-        if count != ref.samples:
-            raise ShardError(f"holds {count} samples but the manifest lists {ref.samples}", ref.path)
-        return {want[o]: payload for o, payload in found.items()}
-
-    def batch(self, begin: int, stop: int) -> dict:
-        s, cfg = self.s, self.cfg
-        positions = local_to_global(np.arange(begin, stop), s.rank, s.world_size)
-        wins = self.plan.window_of(positions)
-        for w in list(self.loaded):
-            if w < wins[0]:
-                del self.loaded[w]
-        for w in np.unique(wins):
-            if int(w) not in self.loaded:
-                self._load(int(w))
-        items = [(int(p), self.loaded[int(w)][int(p)]) for p, w in zip(positions, wins)]
-        present = [(p, it) for p, it in items if it is not None]
-        if not present:
-            return self._emit([], [], begin, stop)
-        if self.size is not None:
-            H, W = self.size
-        else:
-            K0 = present[0][1][1]["K"]
-            H, W = int(K0["height"]), int(K0["width"])
-        n = len(present)
-        # In a worker, the images go straight into shared memory: the DataLoader then passes
-        # a handle to the main process instead of copying the pixels once more.
-        # (the same allocation torch's default_collate makes in workers: no copy at pickling).
-        proto = torch.empty(0, dtype=torch.uint8)
-        if self.in_worker:
-            pair = proto.new(proto._typed_storage()._new_shared(2 * n * 3 * H * W, device=proto.device))
-            pair = pair.resize_(2, n, 3, H, W)
-        else:
-            pair = torch.empty((2, n, 3, H, W), dtype=torch.uint8)
-        cur, des = pair[0].numpy(), pair[1].numpy()
-        for i, (p, (unit, rec, payloads)) in enumerate(present):
-            k = rec["K"]
-            if self.size is None and (int(k["height"]), int(k["width"])) != (H, W):
-                raise UserError(
-                    "images of different sizes meet in one batch; set the loader's image_size",
-                    s.snapshot.shards[unit.source][unit.shard].path,
-                )
-            rng = None
-            if cfg.augment is not None:
-                rng = sample_rng(cfg.seed, self.epoch, unit.source, rec["index"], unit.occurrence)
-            path = s.snapshot.shards[unit.source][unit.shard].path
-            try:
-                K = decode_sample(rec, payloads, self.size, cfg.augment, rng, cur[i], des[i], path)
-            except ShardError as exc:  # an image that passed the CRC but does not decode
-                if not cfg.skip_corrupt:
-                    raise
-                self.new_bad.append(str(exc))
-                present[i] = None
-                continue
-            present[i] = (p, (unit, rec, K))
-        keep = [i for i, it in enumerate(present) if it is not None]
-        if len(keep) < n:  # each sample is decoded by one worker only, so this is consistent
-            present = [present[i] for i in keep]
-            pair = pair[:, keep]
-        return self._emit(present, [pair[0], pair[1]] if present else [], begin, stop)
-
-    def _emit(self, present, images, begin, stop) -> dict:
-        n = len(present)
-        recs = [it[1] for _p, it in present]
-        if images:
-            cur, des = images
-        else:
-            H, W = self.size or (0, 0)
-            cur = des = torch.zeros((0, 3, H, W), dtype=torch.uint8)
-        corrupt, self.new_corrupt = self.new_corrupt, []
-        bad, self.new_bad = self.new_bad, []
-        return {
-            "current": cur,
-            "desired": des,
-            "K": torch.from_numpy(np.stack([it[2].K for _p, it in present]).astype(np.float32)) if n else torch.zeros((0, 3, 3)),
-            "d_star": torch.tensor([r["d_star"] for r in recs], dtype=torch.float32),
-            "label": torch.tensor([r["label"] for r in recs], dtype=torch.float32).reshape(n, 6),
-            "index": torch.tensor([r["index"] for r in recs], dtype=torch.int64),
-            "source": torch.tensor([it[0].source for _p, it in present], dtype=torch.int64),
-            "position": torch.tensor([p for p, _it in present], dtype=torch.int64),
-            "sample_id": [r["sample_id"] for r in recs],
-            "split": [r["split"] for r in recs],
-            "epoch": self.epoch,
-            "block": (begin, stop),
-            "skipped": (stop - begin) - n,
-            "corrupt": corrupt,
-            "bad_samples": bad,
-        }
 
 
 class StreamLoader:
