@@ -112,6 +112,11 @@ class ShardStream(IterableDataset):
     Iterating yields the rest of the current epoch (from :attr:`position`); the main process
     calls :meth:`advance` with each batch it takes, which moves the position and, after the
     epoch's last batch, starts the next epoch with a fresh snapshot of the manifests.
+
+    Under torch.distributed with ``world_size`` > 1, taking a snapshot is collective (rank 0
+    broadcasts its shard list): construct the stream, call :meth:`next_epoch` and reach epoch
+    ends on every rank together. A stream only one rank reads should be built with
+    ``rank=0, world_size=1``.
     Each yielded batch is a dict:
 
     ==================  ===============================  ===================================
