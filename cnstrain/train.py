@@ -478,7 +478,17 @@ def configure_parser(p) -> None:
     p.add_argument("--no-progress", action="store_true")
 
 
+def _exit_on_sigterm() -> None:
+    """SIGTERM (a scheduler's stop, or the DAgger test's) unwinds like Ctrl-C: the collectors
+    started by this run are stopped on the way out. Checkpoints already written stay."""
+    import signal
+    import sys
+
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+
+
 def run(args) -> int:
+    _exit_on_sigterm()
     recipe = load_train_recipe(args.recipe, args.set)
     run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / recipe.name
     fit(recipe, run_dir, progress=not args.no_progress)

@@ -16,8 +16,7 @@ from cnsdata.manifest import read_manifest
 from cnsdata.recipe import load_data_recipe
 from cnsdata.shards import read_shard
 from cnsdata.validate import validate
-from cnstrain.recipe import load_train_recipe
-from cnstrain.train import fit, read_metrics
+from cnstrain.train import read_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = [
@@ -29,6 +28,8 @@ SMALL = [
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
+    """Trainer + collector, started by one command, run until the trainer has taken DAgger
+    samples (or two minutes), then stopped with SIGTERM."""
     tmp = tmp_path_factory.mktemp("dagger")
     offline = tmp / "offline"
     generate(load_data_recipe(ROOT / "recipes/data/tiny.toml", {"output": {"num_shards": 1, "samples_per_shard": 8, "samples_per_scene": 4},
@@ -38,13 +39,26 @@ def trained(tmp_path_factory):
                            .replace("width = 64", "width = 32").replace("height = 64", "height = 32")
                            .replace("max_steps = 40", "max_steps = 6").replace("episodes_per_shard = 2", "episodes_per_shard = 1"))
     dg = tmp / "dg"
+    run = tmp / "run"
     sets = SMALL + [
         f'data.sources=[{{path="{offline}"}}, {{path="{dg}", live=true}}]',
         f'dagger.out="{dg}"', f'dagger.recipe="{recipe_file}"',
-        "train.steps=160", "train.checkpoint_every=10", "data.rescan_every=10", "data.epoch_samples=16",
+        "train.steps=100000", "train.checkpoint_every=10", "data.rescan_every=10", "data.epoch_samples=16",
     ]
-    run = tmp / "run"
-    fit(load_train_recipe(ROOT / "recipes/train/tiny-P-dagger.toml", sets), run, progress=False)
+    cmd = [sys.executable, "-m", "cnstrain", "fit", str(ROOT / "recipes/train/tiny-P-dagger.toml"), "--run-dir", str(run), "--no-progress"]
+    for s in sets:
+        cmd += ["--set", s]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    try:
+        while time.time() < deadline and proc.poll() is None:
+            rows = [r for r in read_metrics(run) if "source_samples" in r] if (run / "metrics.jsonl").exists() else []
+            if rows and rows[-1]["source_samples"][1] > 0:
+                break
+            time.sleep(0.2)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(60)
     return {"run": run, "dg": dg, "recipe": recipe_file}
 
 
@@ -52,7 +66,8 @@ def test_collector_shards_come_from_the_trainers_checkpoints_and_are_consumed(tr
     m = read_manifest(trained["dg"])
     assert m.kind == "dagger" and m.shards, (trained["run"] / "dagger.log").read_text()[-2000:]
     steps = {e.extra["checkpoint_step"] for e in m.shards}
-    assert steps and all(s % 10 == 0 and 10 <= s <= 160 for s in steps)
+    written = {int(p.name.split("-")[1]) for p in (trained["run"] / "checkpoints").glob("step-*")}
+    assert steps and all(s % 10 == 0 and s <= max(written) for s in steps)
     for e in m.shards:
         for s in read_shard(trained["dg"] / "shards" / e.name, decode_images=False):
             assert s.episode["checkpoint_step"] == e.extra["checkpoint_step"]
@@ -61,6 +76,10 @@ def test_collector_shards_come_from_the_trainers_checkpoints_and_are_consumed(tr
     last = [r for r in read_metrics(trained["run"]) if "source_samples" in r][-1]
     assert last["source_samples"][1] > 0 and last["source_samples"][0] > 0
     assert validate(trained["dg"], workers=1)["ok"]
+    # SIGTERM on the trainer stopped its collector too: no process still writes.
+    n = len(read_manifest(trained["dg"]).shards)
+    time.sleep(2)
+    assert len(read_manifest(trained["dg"]).shards) == n
 
 
 def test_killing_the_collector_loses_at_most_its_unfinished_shard(trained):
