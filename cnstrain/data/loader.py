@@ -335,7 +335,8 @@ class StreamLoader:
         try:
             for batch in it:
                 self.stream.advance(batch)
-                yield batch
+                if batch["sample_id"]:  # a block whose samples were all skipped yields nothing
+                    yield batch
         except UserError as exc:
             raise _one_line(exc) from None
         finally:
