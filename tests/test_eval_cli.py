@@ -40,6 +40,8 @@ def test_eval_writes_results_and_is_independent_of_workers(manifest, tmp_path, c
     assert "| pbvs-oracle | 2/2" in (out / "results.md").read_text()
     two = evaluate_policy("pbvs-oracle", manifest, None, workers=2)
     assert _records(two) == _records(res)
+    short = evaluate_policy("pbvs-oracle", manifest, None, workers=1, episodes=1, max_steps=5)
+    assert short["loop"]["max_steps"] == 5 and short["episodes"][0]["stop_reason"] == "max_steps"
     assert main(["eval", "--table", str(out)]) == 0
     assert "| pbvs-oracle | t-cli | 2/2" in capsys.readouterr().out
 
@@ -50,6 +52,7 @@ def test_eval_writes_results_and_is_independent_of_workers(manifest, tmp_path, c
     (["--policy", "pbvs-oracle", "--bench", "missing.json", "--out", "{o}"], "missing.json: no such benchmark manifest"),
     (["--policy", "pbvs-oracle", "--bench", "{m}", "--out", "{o}", "--episodes", "0"], "--episodes must be at least 1"),
     (["--table", "{o}"], "no results.json"),
+    (["--policy", "pbvs-oracle", "--bench", "{m}", "--out", "{o}", "--max-steps", "0"], "--max-steps must be at least 1"),
 ])
 def test_user_errors_are_one_line(manifest, tmp_path, capsys, argv, message):
     argv = [a.format(m=manifest, o=tmp_path / "x") for a in argv]

@@ -36,6 +36,8 @@ def configure_parser(p) -> None:
     p.add_argument("--out", help="output directory (results.json, results.md, plots); with --build: manifest folder")
     p.add_argument("--workers", type=int, default=2, help="parallel worker processes (default 2)")
     p.add_argument("--episodes", type=int, default=None, metavar="N", help="only the first N episodes")
+    p.add_argument("--max-steps", type=int, default=None, metavar="N",
+                   help="override the set's step limit (600); recorded in results.json (for quick demos)")
     p.add_argument("--no-hybrid", action="store_true", help="neural policy: PBVS only (Table I row 7)")
     p.add_argument("--focal-unaware", action="store_true",
                    help="neural policy / canonical-oracle: no denormalisation (d* = 1, no focal correction)")
@@ -52,7 +54,7 @@ def configure_parser(p) -> None:
 
 def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path | None = None, workers: int = 2,
                     episodes: int | None = None, plots: bool = True, progress: bool = False, label: str | None = None,
-                    **options) -> dict:
+                    max_steps: int | None = None, **options) -> dict:
     """Evaluate ``policy`` (name or path) on ``bench``; writes ``out`` when given; returns
     the results dict (what results.json holds)."""
     from .report import build_results, write_outputs
@@ -70,11 +72,16 @@ def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path 
     n = len(b.episodes) if episodes is None else max(0, min(episodes, len(b.episodes)))
     if n == 0:
         raise UserError("no episode to run (--episodes must be at least 1)")
-    results = evaluate(spec, b, workers, episodes=list(range(n)), progress=progress)
+    loop = b.recipe.loop
+    if max_steps is not None:
+        import dataclasses
+
+        loop = dataclasses.replace(loop, max_steps=max_steps)
+    results = evaluate(spec, b, workers, loop=loop, episodes=list(range(n)), progress=progress)
     options_out = {"hybrid": spec.hybrid, "focal_aware": spec.focal_aware, "kalman": spec.kalman}
     if spec.kalman:
         options_out.update(kalman_q=spec.kalman_q, kalman_r=spec.kalman_r)
-    res = build_results(label or spec.label(), spec.policy, b, results, options_out)
+    res = build_results(label or spec.label(), spec.policy, b, results, options_out, loop)
     if out is not None:
         write_outputs(out, res, results, b, plots=plots)
     return res
@@ -107,8 +114,10 @@ def run(args) -> int:
         raise UserError("--workers must be at least 1")
     if args.episodes is not None and args.episodes < 1:
         raise UserError("--episodes must be at least 1")
+    if args.max_steps is not None and args.max_steps < 1:
+        raise UserError("--max-steps must be at least 1")
     res = evaluate_policy(policy, args.bench, args.out, args.workers, args.episodes, plots=not args.no_plots,
-                          progress=not args.no_progress, label=args.label, hybrid=not args.no_hybrid,
+                          progress=not args.no_progress, label=args.label, max_steps=args.max_steps, hybrid=not args.no_hybrid,
                           focal_aware=not args.focal_unaware, kalman=args.kalman, kalman_q=args.kalman_q,
                           kalman_r=args.kalman_r, device=args.device)
     s = res["summary"]

@@ -27,13 +27,14 @@ def sr_text(s: dict) -> str:
     return f"{s['successes']}/{s['episodes']} [{100 * lo:.0f}-{100 * hi:.0f} %]"
 
 
-def build_results(label: str, policy: str, bench, results: list[EpisodeResult], options: dict) -> dict:
-    dt = bench.recipe.loop.dt
+def build_results(label: str, policy: str, bench, results: list[EpisodeResult], options: dict, loop=None) -> dict:
+    loop = loop or bench.recipe.loop
+    dt = loop.dt
     records = [dict(r.record(), dt=dt) for r in results]
     return {"version": RESULTS_VERSION, "label": label, "policy": policy, "options": options,
             "bench": {"name": bench.name, "description": bench.recipe.description, "source": bench.source,
                       "recipe_hash": bench.recipe.hash},
-            "loop": {k: getattr(bench.recipe.loop, k) for k in bench.recipe.loop.__dataclass_fields__},
+            "loop": {k: getattr(loop, k) for k in loop.__dataclass_fields__},
             "summary": summarise(records), "episodes": records}
 
 
