@@ -141,11 +141,15 @@ def ablate(recipe_path: str | Path, out: str | Path, progress: bool = True) -> d
     out = Path(out)
     runs: dict[str, dict[int, Path]] = {}
     total_steps = 0
+    paths = []
     for variant_path in recipe.variants:
         path = (recipe_path.parent / variant_path).resolve()
         if not path.is_file():
             raise UserError(f"variants: no such training recipe {variant_path!r}", recipe_path)
-        for seed in recipe.seeds:
+        paths.append(path)
+    # Seeds outer, variants inner: an interrupted ablation already compares every variant.
+    for seed in recipe.seeds:
+        for path in paths:
             train = load_train_recipe(path, list(recipe.overrides) + [f"train.seed={seed}"])
             total_steps = train.train.steps
             run_dir = out / "runs" / f"{train.name}-seed{seed}"
