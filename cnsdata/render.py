@@ -102,7 +102,9 @@ class Renderer:
     """
 
     def __init__(self, width: int, height: int, engine: str = "tiny"):
-        import pybullet as p
+        from ._pybullet import import_pybullet
+
+        p = import_pybullet()
 
         if engine not in ENGINES:
             raise ValueError(f"engine must be one of {tuple(ENGINES)}, got {engine!r}")
@@ -111,7 +113,9 @@ class Renderer:
         self.width, self.height, self.engine = int(width), int(height), engine
         self.name = ENGINES[engine]
         self._p = p
-        self.client = p.connect(p.DIRECT)
+        from ._pybullet import connect_direct
+
+        self.client = connect_direct()
         self._plugin = None
         if engine == "egl":
             self._load_egl()

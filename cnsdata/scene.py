@@ -295,10 +295,14 @@ class _Physics:
     def get(cls) -> int:
         import os
 
-        import pybullet as p
+        from ._pybullet import import_pybullet
+
+        p = import_pybullet()
 
         if cls.client is None or cls.pid != os.getpid() or not p.isConnected(cls.client):
-            cls.client, cls.pid = p.connect(p.DIRECT), os.getpid()
+            from ._pybullet import connect_direct
+
+            cls.client, cls.pid = connect_direct(), os.getpid()
         return cls.client
 
 
@@ -317,7 +321,9 @@ def settle(hulls: list[np.ndarray], positions: np.ndarray, quats: np.ndarray, ma
     positions, quaternions and the number of steps taken. Deterministic: the client is reset,
     and bodies are created in order.
     """
-    import pybullet as p
+    from ._pybullet import import_pybullet
+
+    p = import_pybullet()
 
     c = _Physics.get()
     p.resetSimulation(physicsClientId=c)

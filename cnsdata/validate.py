@@ -238,7 +238,11 @@ def deep_check(dataset_dir: Path, manifest, n: int, seed: int = 0) -> list[Probl
                     diff = np.abs(out.rgb.astype(np.int16) - ref.astype(np.int16))
                     limit = 0 if s.codec == "png" else 4.0
                     if (diff.max() if s.codec == "png" else diff.mean()) > limit:
-                        problems.append(Problem(entry.name, f"re-rendered {role} image differs from the stored one (mean |diff| {diff.mean():.2f})", s.index))
+                        from .generate import git_revision
+
+                        note = "" if manifest.git_revision in (git_revision(), "unknown") else (
+                            f"; the dataset was built at revision {manifest.git_revision[:10]}, this code is {git_revision()[:10]}")
+                        problems.append(Problem(entry.name, f"re-rendered {role} image differs from the stored one (mean |diff| {diff.mean():.2f}){note}", s.index))
     finally:
         if renderer is not None:
             renderer.close()
