@@ -1,5 +1,6 @@
 """Closed loop with the PBVS oracle on a few 64 px episodes: it reaches every desired pose,
-its rotation error decays by exactly (1 - gain dt) per step, and the stop rules fire as
+its camera centre moves on a straight line, its rotation error decays by exactly (1 - gain dt)
+per step, and the stop rules fire as
 documented on policies built to trigger them."""
 
 import numpy as np
@@ -32,6 +33,8 @@ def test_oracle_reaches_every_desired_pose(bench, renderer):
         assert res.te_mm < 1.0 and res.re_deg < 0.1
         assert res.te_mm == pytest.approx(res.errors[-1, 0])
         assert np.linalg.norm(res.positions[-1] - ep.T_world_des[:3, 3]) * 1e3 == pytest.approx(res.te_mm, abs=1e-9)
+        # PBVS moves the camera centre on a straight line to the goal.
+        assert res.path_ratio == pytest.approx(1.0, abs=1e-3)
         # Under PBVS theta shrinks by (1 - gain dt) per step (rotation about a fixed axis).
         k = np.arange(30)
         expected = res.initial_re_deg * (1 - loop.gain * loop.dt) ** k
