@@ -166,3 +166,27 @@ def test_fp16_needs_cuda(dataset, tmp_path):
     r = load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "train.amp='fp16'"))
     with pytest.raises(UserError, match="fp16"):
         fit(r, tmp_path / "run", progress=False)
+
+
+def test_two_process_ddp_equals_one_process_with_the_global_batch(dataset, tmp_path):
+    # docs/training.md: R ranks with batch B read disjoint halves of each global batch of R*B
+    # samples and average gradients, so they train like one process with batch R*B (equal up
+    # to floating-point summation order).
+    common = overrides(dataset, "train.steps=3", "train.checkpoint_every=3")
+    one = tmp_path / "one"
+    subprocess.run(cli(one, common + ["train.batch_size=8"]), check=True, capture_output=True)
+    two = tmp_path / "two"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517", "-m", "cnstrain",
+           "fit", str(TINY_P), "--run-dir", str(two), "--no-progress"]
+    for s in common + ["train.batch_size=4"]:
+        cmd += ["--set", s]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    (w1, _), (w2, _) = final_state(one), final_state(two)
+    for k in w1:
+        torch.testing.assert_close(w2[k], w1[k], atol=2e-5, rtol=1e-4)
+    l1, l2 = losses(one), losses(two)
+    assert [s for s, *_ in l2] == [1, 2, 3]  # rank 0 alone writes the log, once per step
+    for a, b in zip(l1, l2):
+        assert a[1] == pytest.approx(b[1], rel=1e-4)
