@@ -1,51 +1,46 @@
-"""pybullet without its build banner ("pybullet build time: ..."), which its C code prints to
-the process's stdout on the first connection and which would otherwise interleave with
-command output."""
+"""pybullet without its build banner ("pybullet build time: ..."), which its C++ code buffers
+on import and writes to the process's stdout when the process exits, after any output of
+ours. Importing pybullet through here registers an exit handler that flushes Python's own
+streams and then points file descriptor 1 at /dev/null, so the banner goes nowhere. Nothing of
+ours writes after exit handlers have run."""
 
 from __future__ import annotations
 
-import contextlib
+import atexit
 import os
 import sys
 
+_registered = False
 
-@contextlib.contextmanager
-def _quiet_stdout():
+
+def _silence_stdout_at_exit() -> None:
     try:
-        fd = sys.stdout.fileno()
-    except (AttributeError, OSError, ValueError):  # no real stdout (captured): nothing to hide
-        yield
-        return
-    sys.stdout.flush()
-    saved = os.dup(fd)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, fd)
-        yield
-        _flush_c_stdout()  # the banner sits in C's stdio buffer until flushed
-    finally:
-        os.dup2(saved, fd)
-        os.close(saved)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, 1)
         os.close(devnull)
-
-
-def _flush_c_stdout() -> None:
-    try:
-        import ctypes
-
-        ctypes.CDLL(None).fflush(None)
-    except (OSError, AttributeError):
+    except (OSError, ValueError, AttributeError):
         pass
 
 
 def import_pybullet():
+    global _registered
     import pybullet
 
+    if not _registered:
+        atexit.register(_silence_stdout_at_exit)
+        _registered = True
     return pybullet
 
 
 def connect_direct() -> int:
-    """A new pybullet DIRECT client, quietly."""
+    """A new pybullet DIRECT client."""
     p = import_pybullet()
-    with _quiet_stdout():
-        return p.connect(p.DIRECT)
+    return p.connect(p.DIRECT)
+
+
+def quiet_worker() -> None:
+    """Pool initializer: a worker process writes nothing to stdout (results travel back
+    through the pool; errors still reach stderr), so pybullet's banner cannot either."""
+    _silence_stdout_at_exit()

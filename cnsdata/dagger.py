@@ -301,7 +301,9 @@ def run(args) -> int:
     if args.workers == 1:
         total = collect(*jobs[0])
     else:
-        with mp.get_context("spawn").Pool(args.workers) as pool:
+        from ._pybullet import quiet_worker
+
+        with mp.get_context("spawn").Pool(args.workers, initializer=quiet_worker) as pool:
             total = sum(pool.map(_collect_star, jobs))
     print(f"cnsdata dagger: {total} samples written to {args.out}")
     return 0

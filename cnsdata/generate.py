@@ -349,7 +349,9 @@ def _run(args: list[tuple], workers: int, engine: str, ray_address: str | None):
             _BUILDERS.clear()
     else:
         # spawn: each worker starts clean and owns one pybullet client.
-        with mp.get_context("spawn").Pool(workers, maxtasksperchild=None) as pool:
+        from ._pybullet import quiet_worker
+
+        with mp.get_context("spawn").Pool(workers, initializer=quiet_worker) as pool:
             yield from pool.imap_unordered(_build_shard_star, args)
 
 

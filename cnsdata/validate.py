@@ -270,7 +270,9 @@ def validate(dataset_dir: str | Path, deep: int = 0, workers: int = 2) -> dict:
         else:
             jobs.append((str(shard_dir / e.name), e.samples, e.sha256))
     if workers > 1 and len(jobs) > 1:
-        with mp.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+        from ._pybullet import quiet_worker
+
+        with mp.get_context("spawn").Pool(min(workers, len(jobs)), initializer=quiet_worker) as pool:
             reports = pool.map(_check_shard_star, jobs)
     else:
         reports = [check_shard(*j) for j in jobs]
