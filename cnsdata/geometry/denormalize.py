@@ -78,14 +78,21 @@ def _apply(M: np.ndarray, x: np.ndarray) -> np.ndarray:
 def triangulate_depths(R: np.ndarray, t: np.ndarray, x_c: np.ndarray, x_d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Depths (Z_c, Z_d) of correspondences under ``T_des_cur = (R, t)``, by least squares.
 
-    Solves Z_d x_d = Z_c R x_c + t for each pair (homogeneous x).
+    Solves Z_d x_d = Z_c R x_c + t for each pair (homogeneous x), all pairs at once through
+    their 2 x 2 normal equations.
     """
-    Zc, Zd = np.empty(len(x_c)), np.empty(len(x_c))
-    for i, (a, b) in enumerate(zip(x_c, x_d)):
-        A = np.stack([R @ np.array([a[0], a[1], 1.0]), -np.array([b[0], b[1], 1.0])], axis=1)
-        z, *_ = np.linalg.lstsq(A, -t, rcond=None)
-        Zc[i], Zd[i] = z
-    return Zc, Zd
+    n = len(x_c)
+    a = np.concatenate([x_c, np.ones((n, 1))], axis=1) @ R.T  # R x_c, [N, 3]
+    b = np.concatenate([x_d, np.ones((n, 1))], axis=1)  # x_d, [N, 3]
+    A = np.stack([a, -b], axis=2)  # [N, 3, 2]
+    AtA = np.einsum("nki,nkj->nij", A, A)
+    Atb = np.einsum("nki,k->ni", A, -t)
+    det = AtA[:, 0, 0] * AtA[:, 1, 1] - AtA[:, 0, 1] * AtA[:, 1, 0]
+    ok = np.abs(det) > 1e-300
+    z = np.zeros((n, 2))
+    if np.any(ok):
+        z[ok] = np.linalg.solve(AtA[ok], Atb[ok][..., None])[..., 0]
+    return z[:, 0], z[:, 1]
 
 
 def decompose_essential(E: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
