@@ -13,6 +13,12 @@ from cnstrain.evaluate.bench import BenchCamera, BenchRecipe, LoopConfig, build_
 from cnstrain.evaluate.loop import is_success, run_episode
 
 
+def _oracle():
+    pol = PBVSOracle()
+    pol.uses_images = False  # reads no image: the loop skips the per-step render (as `cnstrain eval` does)
+    return pol
+
+
 @pytest.fixture(scope="module")
 def bench():
     return build_benchmark(BenchRecipe(name="t-oracle", seed=3, episodes=3, camera=BenchCamera(64, 64)))
@@ -27,7 +33,7 @@ def renderer():
 def test_oracle_reaches_every_desired_pose(bench, renderer):
     loop = bench.recipe.loop
     for ep in bench.episodes:
-        res = run_episode(PBVSOracle(), ep, renderer, loop)
+        res = run_episode(_oracle(), ep, renderer, loop)
         assert res.success and res.stop_reason == "converged"
         # The reported error is the one of the last recorded pose, measured independently here.
         assert res.te_mm < 1.0 and res.re_deg < 0.1
@@ -81,3 +87,21 @@ def test_initial_errors_match_the_manifest(bench):
     for ep in bench.episodes:
         d = ep.to_dict()
         assert (d["initial_te_m"], d["initial_re_deg"]) == pose_errors(ep.T_world_des, ep.T_world_cur)
+
+
+def test_hybrid_law_keeps_the_scene_in_view_where_pbvs_loses_it():
+    """Episode 6 of the committed f x 1.5 set: PBVS on the true pose (a straight line in space)
+    takes the scene centre out of the narrow view for many steps; the hybrid (2.5-D) law on the
+    same true pose keeps it in view and still converges."""
+    from pathlib import Path
+
+    from cnstrain.evaluate.bench import read_manifest
+    from cnstrain.evaluate.oracles import HybridOracle
+
+    bench = read_manifest(Path(__file__).resolve().parents[1] / "manifests" / "benchmarks" / "sim-v1-f1.5-d1.5.json")
+    ep = bench.episodes[6]
+    with Renderer(ep.K.width, ep.K.height) as r:
+        pbvs = run_episode(_oracle(), ep, r, bench.recipe.loop)
+        hybrid = run_episode(HybridOracle(), ep, r, bench.recipe.loop)
+    assert pbvs.success and hybrid.success
+    assert pbvs.out_of_view_steps > 10 and hybrid.out_of_view_steps == 0

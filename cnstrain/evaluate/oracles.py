@@ -23,15 +23,81 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from cnsdata.geometry import Intrinsics, denormalize_velocity, invert_pose, make_pose, pbvs_velocity
+from cnsdata.geometry import (Intrinsics, denormalize_velocity, hybrid_velocity, invert_pose, make_pose,
+                              pbvs_velocity, relative_pose, use_hybrid)
 from cnsdata.policy import Observation, PBVSOracle
 
-__all__ = ["CanonicalOracle", "PBVSOracle"]
+__all__ = ["CanonicalOracle", "HybridOracle", "PBVSOracle"]
 
 
 def canonical_like(K: Intrinsics) -> Intrinsics:
     """The same-field-of-view canonical camera at K's image size (f = width, centred)."""
     return Intrinsics(float(K.width), float(K.width), K.width / 2.0, K.height / 2.0, K.width, K.height)
+
+
+class _GridPoints:
+    """Scene surface points from a grid of desired pixels and the desired depth (privileged)."""
+
+    grid = 24
+
+    def _init_points(self, obs: Observation) -> None:
+        depth = getattr(obs, "desired_depth", None)
+        if depth is None or obs.T_world_des is None:
+            raise ValueError(f"{self.name} needs the desired depth and the true poses (privileged)")
+        H, W = depth.shape
+        us = (np.arange(self.grid) + 0.5) * W / self.grid
+        vs = (np.arange(self.grid) + 0.5) * H / self.grid
+        uu, vv = np.meshgrid(us, vs)
+        Z = depth[vv.astype(int).ravel(), uu.astype(int).ravel()].astype(np.float64)
+        keep = Z > 0
+        p = np.stack([uu.ravel(), vv.ravel()], axis=1)[keep]
+        x = obs.K.normalized(p)
+        P_des = np.concatenate([x, np.ones((len(x), 1))], axis=1) * Z[keep, None]
+        self._P_world = P_des @ obs.T_world_des[:3, :3].T + obs.T_world_des[:3, 3]
+        self._p_des, self._Z_des = p, Z[keep]
+
+    def _visible(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
+        """(mask of the points inside the current image, their current pixels [N, 2])."""
+        K = obs.K
+        T_cur_world = invert_pose(obs.T_world_cur)
+        P_c = self._P_world @ T_cur_world[:3, :3].T + T_cur_world[:3, 3]
+        front = P_c[:, 2] > 1e-9
+        p_c = np.full((len(P_c), 2), -1.0)
+        p_c[front] = K.project(P_c[front])
+        inside = front & (p_c[:, 0] >= 0) & (p_c[:, 0] < K.width) & (p_c[:, 1] >= 0) & (p_c[:, 1] < K.height)
+        return inside, p_c
+
+
+class HybridOracle(_GridPoints):
+    """The paper's hybrid (2.5-D) law on the true pose, with gravity centres of the scene points
+    visible in the current image (and their desired positions), switching to PBVS when the
+    centres are within 0.1 sqrt(N16) patches (N16 = (W / 16) (H / 16)): what the neural policy's
+    hybrid option does with perfect estimates (Table I row 7's mechanism, against
+    ``pbvs-oracle``)."""
+
+    uses_images = False
+    name = "hybrid-oracle"
+
+    def __init__(self):
+        self.last_failed = False
+        self.last_hybrid = False
+
+    def reset(self, obs: Observation) -> None:
+        self._init_points(obs)
+
+    def act(self, obs: Observation) -> np.ndarray:
+        T = relative_pose(obs.T_world_des, obs.T_world_cur)
+        inside, p_c = self._visible(obs)
+        self.last_hybrid = False
+        if inside.sum() == 0:
+            return pbvs_velocity(T)
+        xg_c_px, xg_d_px = p_c[inside].mean(axis=0), self._p_des[inside].mean(axis=0)
+        n16 = (obs.K.width // 16) * (obs.K.height // 16)
+        if not use_hybrid(xg_c_px / 16.0, xg_d_px / 16.0, n16):
+            return pbvs_velocity(T)
+        self.last_hybrid = True
+        xn = obs.K.normalized(np.stack([xg_c_px, xg_d_px]))
+        return hybrid_velocity(T, xn[0], xn[1], Z_des=obs.d_star)
 
 
 class CanonicalOracle:

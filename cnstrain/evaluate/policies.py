@@ -2,7 +2,8 @@
 
 A POLICY argument is one of:
 
-- a baseline name: ``pbvs-oracle`` (PBVS on the true pose, the ceiling), ``canonical-oracle``
+- a baseline name: ``pbvs-oracle`` (PBVS on the true pose, the ceiling), ``hybrid-oracle``
+  (the hybrid law on the true pose, :mod:`.oracles`), ``canonical-oracle``
   (a perfect canonical-camera policy, see :mod:`.oracles`), ``sift-pbvs``, ``orb-pbvs``,
   ``sift-ibvs``, ``orb-ibvs`` (:mod:`cnsdata.baselines`);
 - a training run directory (its latest complete checkpoint), a checkpoint folder
@@ -21,7 +22,7 @@ from pathlib import Path
 from cnsdata.baselines import BASELINES
 from cnsdata.errors import UserError
 
-ORACLES = ("pbvs-oracle", "canonical-oracle")
+ORACLES = ("pbvs-oracle", "hybrid-oracle", "canonical-oracle")
 NAMES = ORACLES + tuple(BASELINES)
 
 
@@ -101,6 +102,10 @@ def build_policy(spec: PolicySpec):
 
         policy = PBVSOracle()
         policy.uses_images = False
+    elif spec.policy == "hybrid-oracle":
+        from .oracles import HybridOracle
+
+        policy = HybridOracle()
     elif spec.policy == "canonical-oracle":
         from .oracles import CanonicalOracle
 
