@@ -20,16 +20,15 @@ step "3/5 look at it: cnsdata inspect $DATA --out $DEMO/reports/tiny"
 "$BIN/cnsdata" inspect "$DATA" --out "$DEMO/reports/tiny"
 
 step "4/5 train: cnstrain fit recipes/train/tiny-P.toml --run-dir $RUN"
-"$BIN/cnstrain" fit recipes/train/tiny-P.toml --run-dir "$RUN" --set "data.sources=[{path=\"$DATA\"}]"
+"$BIN/cnstrain" fit recipes/train/tiny-P.toml --run-dir "$RUN" --set "data.sources=[{path=\"$DATA\"}]" --no-progress
 
-if [ -f cnstrain/evaluate/__init__.py ]; then
-  step "5/5 closed loop: cnstrain eval (the trained policy and the PBVS oracle)"
-  "$BIN/cnstrain" eval --policy "$RUN" --bench recipes/bench/demo.toml --out "$DEMO/eval/tiny-P"
-  "$BIN/cnstrain" eval --policy pbvs-oracle --bench recipes/bench/demo.toml --out "$DEMO/eval/pbvs-oracle"
-fi
+BENCH=manifests/benchmarks/sim-v1-default.json
+step "5/5 closed loop: cnstrain eval on 4 episodes of $BENCH (the demo policy, then the PBVS oracle)"
+"$BIN/cnstrain" eval --policy "$RUN" --bench "$BENCH" --episodes 4 --max-steps 300 --out "$DEMO/eval/tiny-P" --no-progress
+"$BIN/cnstrain" eval --policy pbvs-oracle --bench "$BENCH" --episodes 4 --max-steps 300 --out "$DEMO/eval/pbvs-oracle" --no-progress
 
 printf '\nDone. Results:\n'
 printf '  dataset          %s (report: %s)\n' "$DATA" "$DEMO/reports/tiny"
 printf '  training run     %s (metrics.jsonl, plots/loss.png, checkpoints/)\n' "$RUN"
-[ -d "$DEMO/eval" ] && printf '  closed-loop eval %s/eval/*/results.md\n' "$DEMO"
+printf '  closed-loop eval %s/eval/tiny-P/results.md and %s/eval/pbvs-oracle/results.md\n' "$DEMO" "$DEMO"
 exit 0
