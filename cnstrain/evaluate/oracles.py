@@ -1,4 +1,9 @@
-"""Oracles: PBVS on the true pose, and a perfect *canonical-camera* policy.
+"""Oracles: PBVS on the true pose, the hybrid law on the true pose, and a perfect
+*canonical-camera* policy.
+
+:class:`HybridOracle` runs the paper's hybrid (2.5-D) law on the true pose with the gravity
+centres of the scene points visible in the current image: the mechanism of Table I row 7
+(hybrid vs PBVS only) without estimation errors.
 
 :class:`CanonicalOracle` answers what a perfectly trained CNSv2 network would: the network is
 trained on images of the canonical camera K_can in the unit world, so whatever the real camera
@@ -100,7 +105,7 @@ class HybridOracle(_GridPoints):
         return hybrid_velocity(T, xn[0], xn[1], Z_des=obs.d_star)
 
 
-class CanonicalOracle:
+class CanonicalOracle(_GridPoints):
     """A perfect canonical-camera policy (see the module docstring)."""
 
     uses_images = False
@@ -112,31 +117,13 @@ class CanonicalOracle:
         self._P_world = self._p_des = self._Z_des = None
 
     def reset(self, obs: Observation) -> None:
-        depth = getattr(obs, "desired_depth", None)
-        if depth is None or obs.T_world_des is None:
-            raise ValueError("canonical-oracle needs the desired depth and the true poses (privileged)")
-        H, W = depth.shape
-        us = (np.arange(self.grid) + 0.5) * W / self.grid
-        vs = (np.arange(self.grid) + 0.5) * H / self.grid
-        uu, vv = np.meshgrid(us, vs)
-        Z = depth[vv.astype(int).ravel(), uu.astype(int).ravel()].astype(np.float64)
-        keep = Z > 0
-        p = np.stack([uu.ravel(), vv.ravel()], axis=1)[keep]
-        x = obs.K.normalized(p)
-        P_des = np.concatenate([x, np.ones((len(x), 1))], axis=1) * Z[keep, None]
-        self._P_world = P_des @ obs.T_world_des[:3, :3].T + obs.T_world_des[:3, 3]
-        self._p_des, self._Z_des = p, Z[keep]
+        self._init_points(obs)
         self.last_failed = False
 
     def canonical_pose(self, obs: Observation) -> np.ndarray | None:
         """``T_des_cur`` in the canonical unit world, or None with too few visible points."""
         K = obs.K
-        T_cur_world = invert_pose(obs.T_world_cur)
-        P_c = self._P_world @ T_cur_world[:3, :3].T + T_cur_world[:3, 3]
-        front = P_c[:, 2] > 1e-9
-        p_c = np.full((len(P_c), 2), -1.0)
-        p_c[front] = K.project(P_c[front])
-        inside = front & (p_c[:, 0] >= 0) & (p_c[:, 0] < K.width) & (p_c[:, 1] >= 0) & (p_c[:, 1] < K.height)
+        inside, p_c = self._visible(obs)
         if inside.sum() < self.min_points:
             return None
         K_can = canonical_like(K)

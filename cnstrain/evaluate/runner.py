@@ -16,7 +16,7 @@ _WORKER: dict = {}
 def _init_worker(spec: PolicySpec, width: int, height: int, engine: str, threads: int | None = None) -> None:
     from cnsdata.render import Renderer
 
-    if threads is not None:  # parallel workers: one OpenCV thread each, no oversubscription
+    if threads is not None:  # one OpenCV thread: no oversubscription, and the same numerics in every mode
         import cv2
 
         cv2.setNumThreads(threads)
@@ -45,7 +45,7 @@ def evaluate(spec: PolicySpec, bench: Benchmark, workers: int = 2, loop: LoopCon
     results = []
     try:
         if workers <= 1 or len(args) <= 1:
-            _init_worker(spec, cam.width, cam.height, bench.recipe.renderer)
+            _init_worker(spec, cam.width, cam.height, bench.recipe.renderer, 1)
             for a in args:
                 results.append(_run_one(a))
                 bar.update(1)
