@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import UserError
+from .fileio import file_sha256
 
 FORMAT = "cnsdata-catalog/1"
 BUILTIN = "pybullet_data"
@@ -84,14 +85,6 @@ def split_of(mesh_id: str) -> str:
     """train / val / test from a hash of the id: 80 / 10 / 10 %, stable and seed-free."""
     h = int.from_bytes(hashlib.sha256(f"split:{mesh_id}".encode()).digest()[:8], "big") / 2.0**64
     return "train" if h < 0.8 else ("val" if h < 0.9 else "test")
-
-
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 @dataclass(frozen=True)
@@ -176,7 +169,7 @@ class Catalog:
         if verify and entry.path not in self._verified:
             if not path.is_file():
                 raise UserError(f"mesh {entry.id!r} of catalog {self.name!r} is missing", path)
-            if sha256_file(path) != entry.sha256:
+            if file_sha256(path) != entry.sha256:
                 raise UserError(f"mesh {entry.id!r} of catalog {self.name!r} does not match its sha256", path)
             self._verified.add(entry.path)
         return str(path)
@@ -215,7 +208,7 @@ def box_uv_obj(src: str, sha: str, center: tuple, radius: float, cache: str) -> 
     """
     import trimesh
 
-    from .textures import atomic_write_bytes
+    from .fileio import atomic_write_bytes
 
     out = Path(cache) / "meshes" / f"{sha[:32]}-uv{UV_VERSION}.obj"
     if out.is_file():
@@ -388,7 +381,7 @@ def _build_entries(root: Path, files: list[tuple[str, Path]], max_faces: int, pr
         if mesh_id in seen:  # two meshes with one telling name: fall back to the path
             mesh_id = Path(rel).with_suffix("").as_posix()
         seen[mesh_id] = 1
-        entries.append({"id": mesh_id, "path": rel, "sha256": sha256_file(path), **stats,
+        entries.append({"id": mesh_id, "path": rel, "sha256": file_sha256(path), **stats,
                         "split": split_of(mesh_id)})
     return entries, report
 
@@ -426,7 +419,7 @@ def pybullet_data_catalog() -> tuple[dict, list[dict]]:
 
 def write_catalog(catalog: dict, out: str | Path) -> Path:
     """Save a manifest (root made relative to the manifest's folder when it is a path)."""
-    from .textures import atomic_write_bytes
+    from .fileio import atomic_write_bytes
 
     out = Path(out)
     data = dict(catalog)

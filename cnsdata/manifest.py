@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from .errors import UserError
+from .fileio import fsync_dir
 
 FORMAT = "cnsv2-dataset"
 FORMAT_VERSION = 1
@@ -109,8 +110,6 @@ def write_manifest(dataset_dir: str | Path, manifest: Manifest) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
-    from .shards import fsync_dir
-
     fsync_dir(path.parent)
 
 

@@ -46,6 +46,7 @@ from scipy.spatial.transform import Rotation
 
 from . import __version__
 from .errors import ShardError
+from .fileio import file_sha256, fsync_dir
 from .geometry import Intrinsics
 
 LIBRARY = f"cnsv2-pipeline/{__version__}"
@@ -283,25 +284,6 @@ class ShardWriter:
         else:
             self.abort()
         return False
-
-
-def fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 # ----------------------------------------------------------------------------------- reading

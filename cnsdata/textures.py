@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from .errors import UserError
+from .fileio import atomic_write_bytes
 
 PATTERNS = ("noise", "checker", "stripes", "gradient", "blobs", "cells")
 """Procedural pattern names, in the order :func:`sample_texture` indexes them."""
@@ -287,21 +288,6 @@ def cache_dir() -> Path:
         return Path(root)
     xdg = os.environ.get("XDG_CACHE_HOME")
     return (Path(xdg) if xdg else Path.home() / ".cache") / "cnsdata"
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o644)  # mkstemp makes the file private; caches and manifests are not
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def resolve_image_path(spec: TextureSpec) -> str:

@@ -44,7 +44,8 @@ from .manifest import SHARD_DIR, read_manifest
 from .render import FAR_PER_SCALE, NEAR_PER_SCALE
 from .scene import LightSpec, ObjectSpec, SceneSpec
 from .shards import iter_raw_groups, read_shard_info
-from .textures import atomic_write_bytes, texture_path
+from .fileio import atomic_write_bytes
+from .textures import texture_path
 
 USD_SUFFIXES = (".usda", ".usd", ".usdc")
 HORIZONTAL_APERTURE = 20.955
