@@ -18,12 +18,10 @@ from cnsdata.shards import read_shard
 from cnsdata.validate import validate
 from cnstrain.train import read_metrics
 
+from netconfig import SMALL_NET  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
-SMALL = [
-    "model.image_size=32", "model.width=32", "model.depth=1", "model.heads=2", "model.matching_layers=['self','cross']",
-    "model.anchors=2", "model.fine_width=8", "model.controller_width=32", "model.controller_depth=1",
-    "train.batch_size=4", "train.log_every=1", "train.val_every=0", "train.threads=1", "schedule.warmup_steps=2",
-]
+SMALL = SMALL_NET
 
 
 @pytest.fixture(scope="module")

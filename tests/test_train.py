@@ -19,14 +19,12 @@ from cnstrain.checkpoint import complete_checkpoints, latest_checkpoint
 from cnstrain.recipe import load_train_recipe
 from cnstrain.train import fit, lr_at, read_metrics
 
+from netconfig import SMALL_NET  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 TINY_P = ROOT / "recipes/train/tiny-P.toml"
 # A network small enough for tests: 32 px images (2 x 2 patches).
-SMALL = [
-    "model.image_size=32", "model.width=32", "model.depth=1", "model.heads=2", "model.matching_layers=['self','cross']",
-    "model.anchors=2", "model.fine_width=8", "model.controller_width=32", "model.controller_depth=1",
-    "train.batch_size=4", "train.log_every=1", "train.val_every=0", "train.threads=1", "schedule.warmup_steps=2",
-]
+SMALL = SMALL_NET
 
 
 @pytest.fixture(scope="module")
