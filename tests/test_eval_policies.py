@@ -1,7 +1,7 @@
 """The benchmark's policies against independent truths: the canonical-camera oracle equals
 PBVS on the true pose when the camera is canonical (the unaware one: without d*) and closed
 loops converge with denormalisation on under f x 0.5 and x 1.5; the classical pose pipeline recovers a known motion from exact
-correspondences and SIFT-PBVS / ORB-IBVS servo an easy rendered episode; Kalman smoothing."""
+correspondences IBVS gives the closed-form velocity of a sideways shift; SIFT-PBVS servos an easy rendered episode; Kalman smoothing."""
 
 import dataclasses
 
@@ -95,12 +95,27 @@ def easy_episode():
     return dataclasses.replace(ep, T_world_cur=ep.T_world_des @ dT)
 
 
-@pytest.mark.parametrize("policy", [FeaturePBVS("sift"), FeatureIBVS("orb")], ids=["sift-pbvs", "orb-ibvs"])
-def test_classical_baselines_servo_an_easy_episode(easy_episode, policy):
+def test_sift_pbvs_servos_an_easy_episode(easy_episode):
     with Renderer(128, 128) as r:
-        res = run_episode(policy, easy_episode, r, LoopConfig(max_steps=150))
+        res = run_episode(FeaturePBVS("sift"), easy_episode, r, LoopConfig(max_steps=150))
     assert res.success, res.record()
     assert res.te_mm < 0.5 * res.initial_te_mm and res.re_deg < 0.5 * res.initial_re_deg
+
+
+def test_ibvs_closed_form_for_a_sideways_shift_of_a_fronto_parallel_plane():
+    """Points on a plane at depth d* parallel to both images, the current camera shifted by t
+    along x: s - s* = -t / d* for every point, which v = (-t, 0, 0, 0, 0, 0) explains exactly
+    with the interaction matrix at depth d* (L full rank, so the least-squares answer is it)."""
+    rng = np.random.default_rng(1)
+    K, d_star, t = Intrinsics.canonical(128), 0.7, 0.03
+    P = np.c_[rng.uniform(-0.25, 0.25, (60, 2)), np.full(60, d_star)]  # desired camera frame
+    p_d = K.project(P)
+    p_c = K.project(P - np.array([t, 0.0, 0.0]))
+    pol = FeatureIBVS("orb")
+    pol.matcher.match = lambda rgb: (p_c, p_d)
+    pol.matcher.essential_inliers = lambda a, b, K: (None, None)
+    v = pol.act(Observation(None, None, K, d_star))
+    np.testing.assert_allclose(v, [-t, 0, 0, 0, 0, 0], atol=1e-9)
 
 
 def test_no_matches_means_zero_velocity_and_a_flag():
