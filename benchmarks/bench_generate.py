@@ -48,7 +48,7 @@ def main():
     a = ap.parse_args()
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; renderer pybullet TinyRenderer")
     tmp = Path(tempfile.mkdtemp(prefix="bench-generate-"))
-    sizes = {128: (4, 32), 224: (4, 16), 512: (4, 8)}  # shards, pairs per shard
+    sizes = {128: (8, 64), 224: (8, 32), 512: (8, 8)}  # shards, pairs per shard (pool start-up included)
     print(f"{'px':>4} {'pairs/scene':>11} {'1 worker pairs/s':>17} {'2 workers pairs/s':>18} {'speed-up':>9} {'render share (1w)':>18} {'not rendering':>14}")
     for px, (shards, per_shard) in sizes.items():
         if a.quick:
