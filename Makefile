@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 PIP    := $(BIN)/python -m pip install --constraint constraints.txt
 DEMO   ?= demo
 
-.PHONY: demo test test-slow install install-test clean-demo
+.PHONY: demo test install install-test clean-demo
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -30,9 +30,6 @@ demo: install
 test: install-test
 	$(BIN)/python -m pytest -q -m "not slow"; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: no tests were collected" >&2; exit 1; fi; exit $$rc
-
-test-slow: install-test
-	$(BIN)/python -m pytest -q -m slow
 
 clean-demo:
 	rm -rf $(DEMO)
