@@ -50,6 +50,8 @@ class PBVSOracle:
     and the expert whose velocities label DAgger states."""
 
     name = "pbvs-oracle"
+    uses_images = False
+    """It reads the privileged poses only: closed loops may skip rendering for it."""
 
     def reset(self, obs: Observation) -> None:
         pass

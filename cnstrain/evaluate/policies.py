@@ -101,7 +101,6 @@ def build_policy(spec: PolicySpec):
         from cnsdata.policy import PBVSOracle
 
         policy = PBVSOracle()
-        policy.uses_images = False
     elif spec.policy == "hybrid-oracle":
         from .oracles import HybridOracle
 

@@ -13,6 +13,13 @@ from .policies import PolicySpec, build_policy
 _WORKER: dict = {}
 
 
+def _init_pool_worker(*args) -> None:
+    from cnsdata._pybullet import quiet_worker
+
+    quiet_worker()  # results travel back through the pool; nothing for stdout
+    _init_worker(*args)
+
+
 def _init_worker(spec: PolicySpec, width: int, height: int, engine: str, threads: int | None = None) -> None:
     from cnsdata.render import Renderer
 
@@ -51,7 +58,7 @@ def evaluate(spec: PolicySpec, bench: Benchmark, workers: int = 2, loop: LoopCon
                 bar.update(1)
         else:
             ctx = mp.get_context("spawn")
-            with ctx.Pool(min(workers, len(args)), initializer=_init_worker,
+            with ctx.Pool(min(workers, len(args)), initializer=_init_pool_worker,
                           initargs=(spec, cam.width, cam.height, bench.recipe.renderer, 1)) as pool:
                 for r in pool.imap(_run_one, args):
                     results.append(r)
