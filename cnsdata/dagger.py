@@ -32,7 +32,7 @@ import numpy as np
 
 from .config import from_dict, read_toml, recipe_hash
 from .errors import UserError
-from .geometry import integrate_velocity, invert_pose, normalized_label, pbvs_velocity, pose_errors, relative_pose
+from .geometry import integrate_velocity, pose_errors
 from .manifest import SHARD_DIR, Manifest, ShardEntry, add_shard, locked, manifest_path, write_manifest
 from .recipe import DataRecipe
 
@@ -135,7 +135,7 @@ class Collector:
 
     def episode(self, n: int, first_index: int, writer) -> int:
         """Run episode n; add its samples to ``writer``; returns the number of samples."""
-        from .generate import scene_split
+        from .generate import pair_label, scene_scale_of, scene_split
         from .policy import Observation, PBVSOracle
         from .sampling import VisibilityError, center_in_view, sample_visible_pair
         from .scene import assemble_scene
@@ -159,15 +159,14 @@ class Collector:
             return 0
         writer.add_scene(spec.scene_id, spec.to_dict())
         center = np.asarray(spec.center, dtype=np.float64)
-        d_star = float((invert_pose(T_des) @ np.append(center, 1.0))[2])
+        d_star = scene_scale_of(T_des, center)
         des_bytes = encode_image(des.rgb, r.output.codec, r.output.jpeg_quality)
         beta = st.beta(self.checkpoint_step)
         expert = PBVSOracle()
         count = 0
         for step in range(st.max_steps):
             cur = self.renderer.render(T_cur, K, spec.light_for("current"))
-            T_rel = relative_pose(T_des, T_cur)
-            label = normalized_label(T_rel, d_star, None if r.camera.canonical else K)
+            label = pair_label(r, T_des, T_cur, d_star, K)
             obs = Observation(cur.rgb, des.rgb, K, d_star, T_cur, T_des)
             v_expert = expert.act(obs)
             abnormal = (

@@ -17,10 +17,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import multiprocessing as mp
-import os
 import platform
 import subprocess
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,6 +44,16 @@ def rng_for(seed: int, purpose: str, index: int, attempt: int = 0) -> np.random.
     """The generator of one draw: a pure function of (seed, purpose, index[, attempt])."""
     key = (PURPOSES[purpose], int(index)) + ((int(attempt),) if attempt else ())
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=key))
+
+
+def scene_scale_of(T_world_des: np.ndarray, center) -> float:
+    """d* of a pair: the depth of the scene centre in the desired camera (metres)."""
+    return float((invert_pose(T_world_des) @ np.append(np.asarray(center, dtype=np.float64), 1.0))[2])
+
+
+def pair_label(recipe: DataRecipe, T_world_des: np.ndarray, T_world_cur: np.ndarray, d_star: float, K) -> np.ndarray:
+    """The stored label: normalised PBVS of the pair, for the canonical camera."""
+    return normalized_label(relative_pose(T_world_des, T_world_cur), d_star, None if recipe.camera.canonical else K)
 
 
 def shard_name(k: int) -> str:
@@ -194,9 +202,8 @@ class ShardBuilder:
         )
         for key, n in rejections.items():
             stats.rejections[key] = stats.rejections.get(key, 0) + n
-        center_in_des = (invert_pose(T_des) @ np.append(spec.center, 1.0))[:3]
-        d_star = float(center_in_des[2])
-        label = normalized_label(relative_pose(T_des, T_cur), d_star, None if r.camera.canonical else K)
+        d_star = scene_scale_of(T_des, spec.center)
+        label = pair_label(r, T_des, T_cur, d_star, K)
         codec = r.output.codec
         return Sample(
             index=g,

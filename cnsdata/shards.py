@@ -25,8 +25,6 @@ renamed, so a file named ``*.mcap`` is always complete.
 
 from __future__ import annotations
 
-import hashlib
-import io
 import json
 import os
 from dataclasses import dataclass, field

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ShardError, UserError
+from .errors import ShardError
 from .geometry import Intrinsics, is_rotation, normalized_label, relative_pose
 from .manifest import SHARD_DIR, read_manifest
 from .shards import LIBRARY, REQUIRED_TOPICS, SCHEMAS, file_sha256, read_shard_info

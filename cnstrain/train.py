@@ -31,7 +31,7 @@ from cnsdata.errors import UserError
 from .checkpoint import latest_checkpoint, load_checkpoint, prune, save_checkpoint
 from .losses import servo_loss
 from .model import CNSNet
-from .recipe import TrainRecipe, load_train_recipe, recipe_differences, recipe_from_dict
+from .recipe import TrainRecipe, load_train_recipe, recipe_differences
 
 
 def lr_at(step: int, recipe: TrainRecipe) -> float:

@@ -7,7 +7,6 @@ queries and keys. The same block does self attention (context = x) and cross att
 
 from __future__ import annotations
 
-import torch
 import torch.nn.functional as F
 from torch import nn
 
