@@ -1,5 +1,6 @@
 """Dataset generation speed: pairs per second at 128, 224 and 512 px with 1 and 2 workers, and
-the share of worker time spent inside the renderer.
+the share of worker time spent inside the renderer. "speed-up" is wall clock, pool start-up
+included; "steady speed-up" compares pairs per second of worker time (start-up excluded).
 
 Targets (docs/performance.md): everything but rendering at most 15 % of wall time; 2 workers
 at least 1.7x one worker. Run: .venv/bin/python benchmarks/bench_generate.py [--quick]
@@ -32,14 +33,17 @@ def run(px: int, workers: int, shards: int, per_shard: int, per_scene: int, tmp:
     import contextlib
     import io
 
-    buf = io.StringIO()
+    from cnsdata.generate import ShardStats
+
+    stats = ShardStats()
     t = time.perf_counter()
-    with contextlib.redirect_stdout(buf):
-        generate(recipe, out, workers=workers, progress=False)
+    with contextlib.redirect_stdout(io.StringIO()):
+        generate(recipe, out, workers=workers, progress=False, stats=stats)
     wall = time.perf_counter() - t
-    line = buf.getvalue()
-    share = float(line.split("renderer ")[1].split("%")[0]) / 100
-    return {"pairs": shards * per_shard, "wall": wall, "pairs_per_s": shards * per_shard / wall, "render_share": share}
+    pairs = shards * per_shard
+    # Steady state: pairs per second of worker time, times the workers (pool start-up excluded).
+    steady = pairs / (stats.wall_s / workers)
+    return {"pairs": pairs, "wall": wall, "pairs_per_s": pairs / wall, "steady": steady, "render_share": stats.render_s / stats.wall_s}
 
 
 def main():
@@ -49,7 +53,7 @@ def main():
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; renderer pybullet TinyRenderer")
     tmp = Path(tempfile.mkdtemp(prefix="bench-generate-"))
     sizes = {128: (8, 64), 224: (8, 32), 512: (8, 8)}  # shards, pairs per shard (pool start-up included)
-    print(f"{'px':>4} {'pairs/scene':>11} {'1 worker pairs/s':>17} {'2 workers pairs/s':>18} {'speed-up':>9} {'render share (1w)':>18} {'not rendering':>14}")
+    print(f"{'px':>4} {'pairs/scene':>11} {'1 worker pairs/s':>17} {'2 workers pairs/s':>18} {'speed-up':>9} {'steady speed-up':>16} {'render share (1w)':>18} {'not rendering':>14}")
     for px, (shards, per_shard) in sizes.items():
         if a.quick:
             per_shard //= 2
@@ -57,7 +61,7 @@ def main():
             one = run(px, 1, shards, per_shard, per_scene, tmp)
             two = run(px, 2, shards, per_shard, per_scene, tmp)
             print(f"{px:>4} {per_scene:>11} {one['pairs_per_s']:>17.1f} {two['pairs_per_s']:>18.1f} {two['pairs_per_s'] / one['pairs_per_s']:>8.2f}x "
-                  f"{one['render_share']:>17.0%} {1 - one['render_share']:>13.0%}")
+                  f"{two['steady'] / one['steady']:>15.2f}x {one['render_share']:>17.0%} {1 - one['render_share']:>13.0%}")
     shutil.rmtree(tmp, ignore_errors=True)
 
 

@@ -288,8 +288,12 @@ def generate(
     engine: str = "local",
     ray_address: str | None = None,
     progress: bool = True,
+    stats: ShardStats | None = None,
 ) -> Manifest:
-    """Build (or finish) the dataset of ``recipe`` in ``out_dir``; returns its manifest."""
+    """Build (or finish) the dataset of ``recipe`` in ``out_dir``; returns its manifest.
+
+    ``stats``, when given, receives the totals of the shards built (samples, scenes, summed
+    worker seconds, seconds inside the renderer, rejections)."""
     out_dir = Path(out_dir)
     (out_dir / SHARD_DIR).mkdir(parents=True, exist_ok=True)
     existing, pending = plan(recipe, out_dir)
@@ -312,7 +316,7 @@ def generate(
     bar = tqdm(
         total=len(pending) * S, unit="sample", desc=f"generate {recipe.name}", disable=not progress, dynamic_ncols=True
     )
-    totals = ShardStats()
+    totals = stats if stats is not None else ShardStats()
     t0 = time.perf_counter()
     revision = git_revision()  # once per build: every shard of it records the same revision
     args = [(recipe.to_dict(), k, str(out_dir), revision) for k in pending]
