@@ -3,15 +3,15 @@ live manifest is the one every rank uses, so ranks partition each epoch exactly 
 shard is added between their manifest reads."""
 
 import json
-import shutil
 import time
 
 import pytest
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
+from livedata import withhold_last_shard
 from cnsdata.generate import generate
-from cnsdata.manifest import add_shard, read_manifest, write_manifest
+from cnsdata.manifest import add_shard, read_manifest
 from cnsdata.recipe import load_data_recipe
 from cnsdata.shards import read_shard
 
@@ -44,11 +44,8 @@ def dataset(tmp_path_factory):
 
 def test_ranks_share_rank0_snapshot_of_a_live_manifest(dataset, tmp_path):
     live = tmp_path / "live"
-    shutil.copytree(dataset, live)
+    late = withhold_last_shard(dataset, live)
     m = read_manifest(live)
-    late = m.shards[3]
-    m.shards = m.shards[:3]
-    write_manifest(live, m)
     ids = {e.name: [s.sample_id for s in read_shard(live / "shards" / e.name, decode_images=False)] for e in m.shards + [late]}
     late_d = {"name": late.name, "samples": late.samples, "sha256": late.sha256, "first_index": late.first_index, "extra": late.extra}
     mp.spawn(_rank, args=(str(live), f"file://{tmp_path}/pg", str(tmp_path), late_d), nprocs=2, join=True)

@@ -10,6 +10,7 @@ import shutil
 import pytest
 import torch
 
+from livedata import withhold_last_shard
 from cnsdata.generate import generate
 from cnsdata.manifest import add_shard, read_manifest, write_manifest
 from cnsdata.recipe import load_data_recipe
@@ -123,11 +124,7 @@ def test_growing_manifest_joins_at_the_epoch_boundary(dataset, tmp_path):
 
 def test_resume_rebuilds_the_checkpointed_epoch_not_the_grown_one(dataset, tmp_path):
     live = tmp_path / "live"
-    shutil.copytree(dataset, live)
-    m = read_manifest(live)
-    late = m.shards[3]
-    m.shards = m.shards[:3]
-    write_manifest(live, m)
+    late = withhold_last_shard(dataset, live)
     cfg = LoaderConfig((str(live),), batch_size=4, seed=4)
     reference = [b["sample_id"] for b in StreamLoader(ShardStream(cfg, None))]
     loader = StreamLoader(ShardStream(cfg, None))
