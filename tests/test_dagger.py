@@ -1,7 +1,6 @@
 """DAgger: a trainer and its collector together; shards from the trainer's own checkpoints,
 consumed by the trainer, never read unfinished, and sound after the collector is killed."""
 
-import json
 import os
 import signal
 import subprocess

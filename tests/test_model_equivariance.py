@@ -9,7 +9,6 @@ desired image at both positions: there the paper's normalisation (sum of kernel 
 the particles in view) is unaffected by the image border, and P must be exactly equivariant.
 """
 
-import math
 
 import pytest
 import torch

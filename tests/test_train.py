@@ -1,6 +1,5 @@
 """cnstrain fit: bit-exact resumption after SIGKILL, checkpoint atomicity, recipe errors, AMP."""
 
-import json
 import os
 import signal
 import subprocess
