@@ -45,6 +45,24 @@ def latest_checkpoint(run_dir: str | Path) -> Path | None:
     return found[-1] if found else None
 
 
+def model_file(path: str | Path) -> Path:
+    """A run directory (its latest complete checkpoint), a checkpoint folder or a
+    model.safetensors file -> the model.safetensors to load; UserError otherwise."""
+    p = Path(path)
+    if p.is_file():
+        return p
+    if not p.exists():
+        raise UserError("no such run, checkpoint or weights file", p)
+    if (p / "model.safetensors").is_file():
+        return p / "model.safetensors"
+    if (p / "checkpoints").is_dir():
+        ck = latest_checkpoint(p)
+        if ck is None:
+            raise UserError("training run has no complete checkpoint yet", p)
+        return ck / "model.safetensors"
+    raise UserError("directory is neither a training run (checkpoints/) nor a checkpoint (model.safetensors)", p)
+
+
 def _fsync_tree(path: Path) -> None:
     for p in path.iterdir():
         with open(p, "rb") as f:

@@ -123,8 +123,19 @@ class TrainConfig:
     """Complete checkpoints kept besides the best one."""
     threads: int = 0
     """torch intra-op threads (0: torch's default). Bit-exact resumption needs the same value."""
+    init_from: str = ""
+    """Start from these weights instead of a fresh initialisation (fine-tuning): a run
+    directory (its latest complete checkpoint), a checkpoint directory or a model.safetensors.
+    Read once, when the run starts; a resume continues from the run's own checkpoints."""
+    max_minutes: float = 0.0
+    """Wall-clock budget of the training loop in minutes, summed over resumes (0: none). When
+    it is spent the run checkpoints and stops before ``steps``; the schedule still follows
+    ``steps``. A budget makes the stopping step depend on the machine, so such a run is not
+    reproducible step for step."""
 
     def __post_init__(self):
+        if self.max_minutes < 0:
+            raise ValueError(f"train.max_minutes must be >= 0, got {self.max_minutes}")
         for name in ("steps", "batch_size", "grad_accum", "log_every", "checkpoint_every", "keep_last", "val_batches"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name} must be at least 1, got {getattr(self, name)}")

@@ -355,17 +355,26 @@ def fit(recipe: TrainRecipe, run_dir: str | Path, progress: bool = True) -> dict
     scaler = torch.amp.GradScaler(device.type, enabled=t_cfg.amp == "fp16")
     streams = Streams(recipe, dist.rank, dist.world_size)
 
-    step, best_val, best_step = 0, None, None
+    step, best_val, best_step, spent_s = 0, None, None, 0.0
     ckpt = latest_checkpoint(run_dir)
     if ckpt is not None:
         state = load_checkpoint(ckpt, model, optimizer, scaler)
         step, best_val, best_step = state["step"], state.get("best_val"), state.get("best_step")
+        spent_s = float(state.get("train_seconds", 0.0))
         streams.load_state_dict(state["loader"])
         if dist.main:
             print(f"cnstrain fit: resuming {run_dir} from step {step} ({ckpt.name})")
-    if step >= t_cfg.steps:
+    elif t_cfg.init_from:
+        init_weights(model, t_cfg.init_from)
         if dist.main:
-            print(f"cnstrain fit: {run_dir} already reached step {step} of {t_cfg.steps}; nothing to do")
+            # The starting point is checkpoint 0: a resume, and DAgger collectors, start from it.
+            save_checkpoint(run_dir, 0, model, optimizer, scaler, _trainer_state(0, streams, None, None, 0.0, recipe))
+            print(f"cnstrain fit: {recipe.name} starts from the weights of {t_cfg.init_from}")
+    budget_s = t_cfg.max_minutes * 60.0
+    if step >= t_cfg.steps or (budget_s and spent_s >= budget_s):
+        if dist.main:
+            print(f"cnstrain fit: {run_dir} already reached step {step} of {t_cfg.steps}"
+                  + (" (wall-clock budget spent)" if step < t_cfg.steps else "") + "; nothing to do")
         return {"run_dir": str(run_dir), "step": step, "best_val": best_val, "resumed": True}
 
     net = model
@@ -380,7 +389,7 @@ def fit(recipe: TrainRecipe, run_dir: str | Path, progress: bool = True) -> dict
     collectors = start_collectors(recipe, run_dir) if dist.main and recipe.dagger.enabled else []
     try:
         step, best_val, best_step = _loop(recipe, run_dir, dist, device, model, net, optimizer, scaler, streams, log, bar,
-                                          params, step, best_val, best_step)
+                                          params, step, best_val, best_step, spent_s)
     finally:
         stop_collectors(collectors)
         streams.close()
@@ -392,10 +401,50 @@ def fit(recipe: TrainRecipe, run_dir: str | Path, progress: bool = True) -> dict
     return {"run_dir": str(run_dir), "step": step, "best_val": best_val, "best_step": best_step}
 
 
-def _loop(recipe, run_dir, dist, device, model, net, optimizer, scaler, streams, log, bar, params, step, best_val, best_step):
-    """Optimiser steps until ``train.steps``; returns (step, best_val, best_step)."""
+def init_weights(model: CNSNet, source: str) -> None:
+    """Load the weights of ``source`` (run dir, checkpoint or safetensors) into ``model``."""
+    from safetensors.torch import load_file
+
+    from .checkpoint import model_file
+
+    path = model_file(source)
+    try:
+        model.load_state_dict(load_file(str(path)))
+    except (RuntimeError, ValueError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise UserError(f"train.init_from: weights do not fit this recipe's model ({first})", path) from None
+
+
+def _trainer_state(step, streams, best_val, best_step, spent_s, recipe) -> dict:
+    return {
+        "step": step,
+        "loader": streams.state_dict(),
+        "best_val": best_val,
+        "best_step": best_step,
+        "train_seconds": spent_s,
+        "recipe": recipe.to_dict(),
+    }
+
+
+def _budget_spent(spent_s: float, budget_s: float, dist) -> bool:
+    """Whether the wall-clock budget is spent; under DDP rank 0 decides for everyone."""
+    if not budget_s:
+        return False
+    flag = torch.tensor([1.0 if spent_s >= budget_s else 0.0])
+    if dist.world_size > 1:
+        import torch.distributed as tdist
+
+        tdist.broadcast(flag, 0)
+    return bool(flag.item())
+
+
+def _loop(recipe, run_dir, dist, device, model, net, optimizer, scaler, streams, log, bar, params, step, best_val, best_step,
+          spent_s=0.0):
+    """Optimiser steps until ``train.steps`` (or the wall-clock budget); returns (step, best_val, best_step)."""
     t_cfg = recipe.train
+    budget_s = t_cfg.max_minutes * 60.0
     t_window, samples_window = time.perf_counter(), 0
+    t_last = t_window
     while step < t_cfg.steps:
         lr = lr_at(step, recipe)
         for g in optimizer.param_groups:
@@ -422,13 +471,16 @@ def _loop(recipe, run_dir, dist, device, model, net, optimizer, scaler, streams,
         scaler.update()
         step += 1
         streams.after_step(step)
+        now = time.perf_counter()
+        spent_s, t_last = spent_s + (now - t_last), now
+        stop = _budget_spent(spent_s, budget_s, dist)
         if dist.world_size > 1:
             import torch.distributed as tdist
 
             tdist.all_reduce(sums)
             sums /= dist.world_size
-        if step % t_cfg.log_every == 0 or step == t_cfg.steps:
-            now = time.perf_counter()
+        last = step == t_cfg.steps or stop
+        if step % t_cfg.log_every == 0 or last:
             row = {
                 "step": step,
                 "loss": float(sums[0]),
@@ -446,21 +498,15 @@ def _loop(recipe, run_dir, dist, device, model, net, optimizer, scaler, streams,
             log.write(row)
             bar.set_postfix(loss=f"{row['loss']:.3f}", lr=f"{lr:.2e}")
             t_window, samples_window = now, 0
-        if t_cfg.val_every and (step % t_cfg.val_every == 0 or step == t_cfg.steps):
+        if t_cfg.val_every and (step % t_cfg.val_every == 0 or last):
             val = validation_loss(model, streams.val_iter, recipe, device)
             if val is not None:
                 log.write({"step": step, **val})
                 if best_val is None or val["val_loss"] < best_val:
                     best_val, best_step = val["val_loss"], step
-        if step % t_cfg.checkpoint_every == 0 or step == t_cfg.steps:
+        if step % t_cfg.checkpoint_every == 0 or last:
             if dist.main:
-                state = {
-                    "step": step,
-                    "loader": streams.state_dict(),
-                    "best_val": best_val,
-                    "best_step": best_step,
-                    "recipe": recipe.to_dict(),
-                }
+                state = _trainer_state(step, streams, best_val, best_step, spent_s, recipe)
                 save_checkpoint(run_dir, step, model, optimizer, scaler, state)
                 prune(run_dir, t_cfg.keep_last, best_step)
             if dist.world_size > 1:
@@ -468,6 +514,10 @@ def _loop(recipe, run_dir, dist, device, model, net, optimizer, scaler, streams,
 
                 tdist.barrier()
         bar.update(1)
+        if stop:
+            if dist.main:
+                print(f"cnstrain fit: wall-clock budget of {t_cfg.max_minutes:g} min spent at step {step}")
+            break
     return step, best_val, best_step
 
 

@@ -187,3 +187,40 @@ def test_two_process_ddp_equals_one_process_with_the_global_batch(dataset, tmp_p
     assert [s for s, *_ in l2] == [1, 2, 3]  # rank 0 alone writes the log, once per step
     for a, b in zip(l1, l2):
         assert a[1] == pytest.approx(b[1], rel=1e-4)
+
+
+def test_init_from_starts_from_the_given_weights_and_resumes_from_its_own(dataset, tmp_path):
+    src = tmp_path / "src"
+    fit(load_train_recipe(TINY_P, overrides(dataset, "train.steps=3", "train.checkpoint_every=3")), src, progress=False)
+    r = load_train_recipe(TINY_P, overrides(dataset, "train.steps=4", "train.checkpoint_every=2", f"train.init_from='{src}'"))
+    run = tmp_path / "run"
+    fit(r, run, progress=False)
+    start = load_file(str(run / "checkpoints/step-00000000/model.safetensors"))
+    w_src = load_file(str(latest_checkpoint(src) / "model.safetensors"))
+    assert start.keys() == w_src.keys() and all(torch.equal(start[k], w_src[k]) for k in w_src)
+    # A fresh initialisation from the same seed differs (the weights really came from src).
+    fresh = tmp_path / "fresh"
+    fit(load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "train.checkpoint_every=2")), fresh, progress=False)
+    assert not all(torch.equal(load_file(str(latest_checkpoint(fresh) / "model.safetensors"))[k], w_src[k]) for k in w_src)
+
+
+def test_init_from_that_does_not_fit_is_one_user_error(dataset, tmp_path):
+    src = tmp_path / "src"
+    fit(load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "train.checkpoint_every=1")), src, progress=False)
+    other = load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "model.controller_width=16", f"train.init_from='{src}'"))
+    with pytest.raises(UserError, match="init_from"):
+        fit(other, tmp_path / "run", progress=False)
+    missing = load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", f"train.init_from='{tmp_path / 'nope'}'"))
+    with pytest.raises(UserError, match="nope"):
+        fit(missing, tmp_path / "run2", progress=False)
+
+
+def test_wall_clock_budget_stops_early_with_a_checkpoint_and_stays_stopped(dataset, tmp_path):
+    r = load_train_recipe(TINY_P, overrides(dataset, "train.steps=100000", "train.checkpoint_every=1000", "train.max_minutes=0.002"))
+    run = tmp_path / "run"
+    out = fit(r, run, progress=False)
+    assert 1 <= out["step"] < 100000
+    assert latest_checkpoint(run).name == f"step-{out['step']:08d}"
+    assert losses(run)[-1][0] == out["step"]  # the last step is logged
+    again = fit(r, run, progress=False)
+    assert again["step"] == out["step"] and again.get("resumed")

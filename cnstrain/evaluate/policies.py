@@ -65,28 +65,11 @@ class PolicySpec:
 
 def resolve_model_path(arg: str) -> Path:
     """A run dir, checkpoint folder or safetensors file -> the model.safetensors to load."""
-    p = Path(arg)
-    if p.is_file():
-        return p
-    if not p.exists():
+    from cnstrain.checkpoint import model_file
+
+    if not Path(arg).exists():
         raise UserError(f"not a policy name ({', '.join(NAMES)}) nor an existing path", arg)
-    if (p / "model.safetensors").is_file():
-        return p / "model.safetensors"
-    if (p / "checkpoints").is_dir():
-        try:
-            from cnstrain.checkpoint import latest_checkpoint
-        except ImportError:  # pragma: no cover - the module ships with cnstrain
-            latest_checkpoint = _latest_checkpoint
-        ck = latest_checkpoint(p)
-        if ck is None:
-            raise UserError("training run has no complete checkpoint yet", p)
-        return ck / "model.safetensors"
-    raise UserError("directory is neither a training run (checkpoints/) nor a checkpoint (model.safetensors)", p)
-
-
-def _latest_checkpoint(run_dir: Path):
-    found = [c for c in (run_dir / "checkpoints").glob("step-*") if (c / "COMPLETE").is_file()]
-    return max(found, key=lambda c: int(c.name.split("-")[1])) if found else None
+    return model_file(arg)
 
 
 def make_spec(policy: str, **options) -> PolicySpec:
