@@ -255,7 +255,40 @@ def _converted_obj(src: str, sha: str, cache: str) -> str:
 @lru_cache(maxsize=4096)
 def hull_points(path: str, max_points: int = 256) -> np.ndarray:
     """Vertices of the convex hull of a mesh file [N, 3] (file units), at most ``max_points``
-    (farthest-point subsampled): a small, cheap collision shape for settling."""
+    (farthest-point subsampled): a small, cheap collision shape for settling.
+
+    Loading a mesh and computing its hull costs several milliseconds, about a third of a
+    scene's assembly, so the result is also kept on disk (the cache folder's ``hulls/``, keyed
+    by the file's path, size and modification time): the exact same array, read back in
+    microseconds by every later process.
+    """
+    import io
+
+    from .fileio import atomic_write_bytes
+    from .textures import cache_dir
+
+    st = os.stat(path)
+    key = hashlib.sha256(f"{os.path.abspath(path)}|{st.st_size}|{st.st_mtime_ns}|{max_points}".encode()).hexdigest()[:32]
+    cached = cache_dir() / "hulls" / f"{key}.npy"
+    pts = None
+    if cached.is_file():
+        try:
+            pts = np.load(cached, allow_pickle=False)
+        except (OSError, ValueError):  # a damaged cache file is recomputed and replaced
+            pts = None
+    if pts is None or pts.ndim != 2 or pts.shape[1] != 3:
+        pts = _compute_hull_points(path, max_points)
+        buf = io.BytesIO()
+        np.save(buf, pts, allow_pickle=False)
+        try:
+            atomic_write_bytes(cached, buf.getvalue())
+        except OSError:  # a read-only cache only costs speed
+            pass
+    pts.setflags(write=False)
+    return pts
+
+
+def _compute_hull_points(path: str, max_points: int) -> np.ndarray:
     import trimesh
 
     mesh = trimesh.load(path, force="mesh")
@@ -267,7 +300,6 @@ def hull_points(path: str, max_points: int = 256) -> np.ndarray:
             chosen.append(int(np.argmax(d)))
             d = np.minimum(d, np.linalg.norm(pts - pts[chosen[-1]], axis=1))
         pts = pts[chosen]
-    pts.setflags(write=False)
     return pts
 
 

@@ -302,9 +302,12 @@ def encode_image(rgb: np.ndarray, codec: str, jpeg_quality: int = 95) -> bytes:
 
     bgr = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)
     if codec == "png":
-        # Huffman-only deflate: as small as the default on rendered images and about twice
-        # as fast to encode (measured in benchmarks/bench_generate.py).
-        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 3, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY])
+        # Huffman-only deflate after the SUB filter: on rendered images 5-10 % larger than
+        # zlib's default with adaptive filters and about 3x faster to encode (0.36 against
+        # 0.67 ms with adaptive filters at 128 px, 6.3 against 12.4 ms at 512 px;
+        # docs/performance.md).
+        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 3, cv2.IMWRITE_PNG_STRATEGY,
+                                             cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB])
     elif codec == "jpeg":
         ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
     else:

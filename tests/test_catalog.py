@@ -190,3 +190,24 @@ def test_box_uv_copy_keeps_the_geometry_and_adds_uvs():
     uv = np.array([[float(x) for x in l.split()[1:]] for l in lines if l.startswith("vt ")])
     assert uv.min() >= -1e-6 and uv.max() <= 1 + 1e-6 and uv.std() > 0.05
     assert cat.textured_render_path(cat.get("duck")) == cat.render_path(cat.get("duck"))  # own UVs
+
+
+def test_hull_points_from_the_disk_cache_equal_a_fresh_computation(tmp_path):
+    from cnsdata.catalog import _compute_hull_points, hull_points
+    from cnsdata.textures import cache_dir
+
+    mesh = trimesh.creation.icosphere(subdivisions=3)  # 642 hull vertices: subsampled to 256
+    path = str(tmp_path / "ball.obj")
+    mesh.export(path)
+    hull_points.cache_clear()
+    first = hull_points(path)
+    files = list((cache_dir() / "hulls").glob("*.npy"))
+    assert len(files) == 1 and first.shape == (256, 3) and not first.flags.writeable
+    hull_points.cache_clear()
+    again = hull_points(path)  # read from disk this time
+    assert np.array_equal(again, first) and np.array_equal(again, _compute_hull_points(path, 256))
+    files[0].write_bytes(b"not an npy file")  # a damaged cache entry is recomputed and replaced
+    hull_points.cache_clear()
+    assert np.array_equal(hull_points(path), first)
+    assert np.array_equal(np.load(files[0]), first)
+    hull_points.cache_clear()
