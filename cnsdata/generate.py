@@ -180,8 +180,9 @@ class ShardBuilder:
             rng = rng_for(r.seed, "scene", scene_index, attempt)
             spec = assemble_scene(rng, self.catalog, r.scene, r.scene_scale, split, scene_id)
             self.renderer.load_scene(spec, {self.catalog.name: self.catalog})
+            objects = {f"object_{i}": o.T_world_mesh() for i, o in enumerate(spec.objects)}  # shared by the samples
             try:
-                samples = [self._sample(g, spec, split, renderer, stats, attempt) for g in range(first, first + count)]
+                samples = [self._sample(g, spec, split, renderer, stats, attempt, objects) for g in range(first, first + count)]
             except VisibilityError as exc:
                 stats.rejections["scenes_redrawn"] = stats.rejections.get("scenes_redrawn", 0) + 1
                 last = exc
@@ -190,7 +191,7 @@ class ShardBuilder:
             return spec, samples
         raise UserError(f"{scene_id}: no visible pose pairs in {SCENE_ATTEMPTS} scene draws ({last})")
 
-    def _sample(self, g: int, spec, split: str, renderer, stats: ShardStats, attempt: int = 0) -> Sample:
+    def _sample(self, g: int, spec, split: str, renderer, stats: ShardStats, attempt: int, objects: dict) -> Sample:
         from .sampling import sample_visible_pair
 
         r = self.recipe
@@ -220,7 +221,7 @@ class ShardBuilder:
             current_image=encode_image(cur.rgb, codec, r.output.jpeg_quality),
             desired_depth=des.depth,
             current_depth=cur.depth,
-            objects={f"object_{i}": o.T_world_mesh() for i, o in enumerate(spec.objects)},
+            objects=objects,
         )
 
 

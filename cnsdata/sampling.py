@@ -18,7 +18,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from .errors import UserError
 from .geometry import Intrinsics, hemisphere_pose, invert_pose
@@ -84,8 +83,21 @@ def sample_camera_pose(rng: np.random.Generator, radius: tuple[float, float], el
     azimuth = float(rng.uniform(-math.pi, math.pi))
     T = hemisphere_pose(r, elevation, azimuth, np.asarray(center, dtype=np.float64))
     angles = [_uniform(rng, rz_deg), _uniform(rng, ry_deg), _uniform(rng, rx_deg)]
-    T[:3, :3] = T[:3, :3] @ Rotation.from_euler("ZYX", angles, degrees=True).as_matrix()
+    T[:3, :3] = T[:3, :3] @ euler_zyx(*angles)
     return T
+
+
+def euler_zyx(rz_deg: float, ry_deg: float, rx_deg: float) -> np.ndarray:
+    """``Rz(rz) @ Ry(ry) @ Rx(rx)``: intrinsic Z-Y-X angles in degrees (scipy's "ZYX"), written
+    out because scipy's Rotation costs more than the rest of a pose draw."""
+    cz, sz = math.cos(math.radians(rz_deg)), math.sin(math.radians(rz_deg))
+    cy, sy = math.cos(math.radians(ry_deg)), math.sin(math.radians(ry_deg))
+    cx, sx = math.cos(math.radians(rx_deg)), math.sin(math.radians(rx_deg))
+    return np.array([
+        [cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx],
+        [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx],
+        [-sy, cy * sx, cy * cx],
+    ])
 
 
 def hemisphere_pose_pair(rng: np.random.Generator, cfg: PoseConfig, center, scene_scale: float = 1.0

@@ -184,3 +184,12 @@ def test_defaults_are_the_predecessor_protocol():
     assert (c.current_radius, c.current_elevation_deg, c.current_rz_deg, c.current_ry_deg, c.current_rx_deg) == (
         (0.5, 0.9), (30.0, 90.0), (-60.0, 60.0), (-10.0, 10.0), (-10.0, 10.0))
     assert dataclasses.is_dataclass(c)
+
+
+def test_euler_zyx_equals_scipy_intrinsic_zyx():
+    from cnsdata.sampling import euler_zyx
+
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        a = rng.uniform([-180, -89, -180], [180, 89, 180])
+        assert np.allclose(euler_zyx(*a), Rotation.from_euler("ZYX", a, degrees=True).as_matrix(), atol=1e-12)
