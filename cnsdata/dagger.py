@@ -125,6 +125,12 @@ class Collector:
             time.sleep(0.5)
         step = step_of(ckpt)
         if step > self.checkpoint_step:
+            if self.policy is None:
+                import torch
+
+                # One intra-op thread: the collector shares the machine with the trainer, and
+                # two thread pools spinning on the same cores slow both down severalfold.
+                torch.set_num_threads(1)
             try:
                 self.policy = NeuralPolicy.from_checkpoint(ckpt)
             except UserError:
