@@ -22,13 +22,13 @@ from cnsdata.recipe import load_data_recipe
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run(px: int, workers: int, shards: int, per_shard: int, per_scene: int, tmp: Path) -> dict:
+def run(px: int, workers: int, shards: int, per_shard: int, per_scene: int, tmp: Path, codec: str = "png") -> dict:
     recipe = load_data_recipe(
         ROOT / "recipes/data/tiny.toml",
         {"camera": {"width": px, "height": px}, "scene": {"max_objects": 6},
-         "output": {"num_shards": shards, "samples_per_shard": per_shard, "samples_per_scene": per_scene, "codec": "png"}},
+         "output": {"num_shards": shards, "samples_per_shard": per_shard, "samples_per_scene": per_scene, "codec": codec}},
     )
-    out = tmp / f"g-{px}-{workers}-{per_scene}"
+    out = tmp / f"g-{px}-{workers}-{per_scene}-{codec}"
     shutil.rmtree(out, ignore_errors=True)
     import contextlib
     import io
@@ -53,14 +53,17 @@ def main():
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; renderer pybullet TinyRenderer")
     tmp = Path(tempfile.mkdtemp(prefix="bench-generate-"))
     sizes = {128: (8, 64), 224: (8, 32), 512: (8, 8)}  # shards, pairs per shard (pool start-up included)
-    print(f"{'px':>4} {'pairs/scene':>11} {'1 worker pairs/s':>17} {'2 workers pairs/s':>18} {'speed-up':>9} {'steady speed-up':>16} {'render share (1w)':>18} {'not rendering':>14}")
+    # Warm-up: fills the per-user caches (mesh hulls, procedural textures) that every later
+    # build finds, so the rows below are the steady state of a machine that has built before.
+    run(128, 1, 8, 64, 4, tmp)  # the most scenes any row below draws (the same ones)
+    print(f"{'px':>4} {'pairs/scene':>11} {'codec':>5} {'1 worker pairs/s':>17} {'2 workers pairs/s':>18} {'speed-up':>9} {'steady speed-up':>16} {'render share (1w)':>18} {'not rendering':>14}")
     for px, (shards, per_shard) in sizes.items():
         if a.quick:
             per_shard //= 2
-        for per_scene in (4, per_shard):
-            one = run(px, 1, shards, per_shard, per_scene, tmp)
-            two = run(px, 2, shards, per_shard, per_scene, tmp)
-            print(f"{px:>4} {per_scene:>11} {one['pairs_per_s']:>17.1f} {two['pairs_per_s']:>18.1f} {two['pairs_per_s'] / one['pairs_per_s']:>8.2f}x "
+        for per_scene, codec in ((4, "png"), (per_shard, "png"), (per_shard, "jpeg")):
+            one = run(px, 1, shards, per_shard, per_scene, tmp, codec)
+            two = run(px, 2, shards, per_shard, per_scene, tmp, codec)
+            print(f"{px:>4} {per_scene:>11} {codec:>5} {one['pairs_per_s']:>17.1f} {two['pairs_per_s']:>18.1f} {two['pairs_per_s'] / one['pairs_per_s']:>8.2f}x "
                   f"{two['steady'] / one['steady']:>15.2f}x {one['render_share']:>17.0%} {1 - one['render_share']:>13.0%}")
     shutil.rmtree(tmp, ignore_errors=True)
 

@@ -164,8 +164,11 @@ class Renderer:
     bodies but keeps loaded textures (decoding one costs a few ms); the reset bounds the
     memory that visual shapes and textures hold."""
 
+    MAX_TEXTURE_SIDE = 512
+    """Image textures larger than this are loaded shrunk to it (see ``texture_path``)."""
+
     def _texture_id(self, tex) -> int:
-        path = texture_path(tex)
+        path = texture_path(tex, self.MAX_TEXTURE_SIDE)
         if path not in self._textures:
             self._textures[path] = self._p.loadTexture(path, physicsClientId=self.client)
         return self._textures[path]

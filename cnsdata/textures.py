@@ -298,13 +298,18 @@ def resolve_image_path(spec: TextureSpec) -> str:
     return spec.path
 
 
-def texture_path(spec: TextureSpec) -> str:
-    """A file pybullet can ``loadTexture``: the image itself, or the cached procedural PNG."""
+def texture_path(spec: TextureSpec, max_side: int | None = None) -> str:
+    """A file pybullet can ``loadTexture``: the image itself, or the cached procedural PNG.
+
+    With ``max_side``, an image texture larger than that is replaced by a cached copy shrunk
+    to fit (area interpolation, aspect kept): decoding a 2048 x 2048 texture in the renderer
+    costs tens of milliseconds, and no image this tool renders (512 px at most) resolves more.
+    """
     if spec.kind != "procedural":
         path = resolve_image_path(spec)
         if not os.path.isfile(path):
             raise UserError("texture image not found", path)
-        return path
+        return _fitted(path, max_side) if max_side else path
     path = cache_dir() / "textures" / f"{spec.pattern}-{spec.key()}.png"
     if not path.is_file():
         ok, buf = cv2.imencode(".png", cv2.cvtColor(make_texture(spec), cv2.COLOR_RGB2BGR))
@@ -312,6 +317,26 @@ def texture_path(spec: TextureSpec) -> str:
             raise RuntimeError("PNG encoding failed")
         atomic_write_bytes(path, buf.tobytes())
     return str(path)
+
+
+def _fitted(path: str, max_side: int) -> str:
+    """``path``, or a cached PNG copy of it shrunk so that its longer side is ``max_side``."""
+    st = os.stat(path)
+    key = hashlib.sha256(f"{os.path.abspath(path)}|{st.st_size}|{st.st_mtime_ns}|{max_side}".encode()).hexdigest()[:24]
+    out = cache_dir() / "textures" / f"fit{max_side}-{key}.png"
+    if out.is_file():
+        return str(out)
+    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if img is None or max(img.shape[:2]) <= max_side:
+        return path  # small enough (or unreadable by OpenCV: pybullet gets the original)
+    h, w = img.shape[:2]
+    f = max_side / max(h, w)
+    small = cv2.resize(img, (max(1, round(w * f)), max(1, round(h * f))), interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".png", small)
+    if not ok:  # pragma: no cover - OpenCV encodes what it decoded
+        return path
+    atomic_write_bytes(out, buf.tobytes())
+    return str(out)
 
 
 # pybullet_data images that are heightmaps or robot decals are still fine as textures; only

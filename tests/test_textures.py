@@ -105,3 +105,20 @@ def test_cache_key_changes_with_the_generator_version(monkeypatch):
     before = spec.key()
     monkeypatch.setattr(textures, "GENERATOR_VERSION", textures.GENERATOR_VERSION + 1)
     assert spec.key() != before  # stale cached pixels of an older generator are never served
+
+
+def test_large_image_textures_are_shrunk_copies_small_ones_the_originals(tmp_path):
+    big = np.random.default_rng(0).integers(0, 255, (600, 1200, 3), dtype=np.uint8)
+    cv2.imwrite(str(tmp_path / "big.png"), big)
+    cv2.imwrite(str(tmp_path / "small.png"), big[:100, :200])
+    spec = TextureSpec(kind="image", path=str(tmp_path / "big.png"))
+    assert texture_path(spec) == str(tmp_path / "big.png")  # no limit: the original
+    fitted = texture_path(spec, max_side=300)
+    assert fitted.startswith(str(tmp_path / "cache"))
+    img = cv2.imread(fitted)
+    assert img.shape == (150, 300, 3)  # aspect kept
+    ref = cv2.resize(big, (300, 150), interpolation=cv2.INTER_AREA)  # independent: what it must hold
+    assert np.array_equal(img, ref)
+    assert texture_path(spec, max_side=300) == fitted  # cached
+    small = TextureSpec(kind="image", path=str(tmp_path / "small.png"))
+    assert texture_path(small, max_side=300) == str(tmp_path / "small.png")
