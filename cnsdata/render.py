@@ -164,11 +164,15 @@ class Renderer:
     bodies but keeps loaded textures (decoding one costs a few ms); the reset bounds the
     memory that visual shapes and textures hold."""
 
-    MAX_TEXTURE_SIDE = 512
-    """Image textures larger than this are loaded shrunk to it (see ``texture_path``)."""
+    @property
+    def max_texture_side(self) -> int:
+        """Image textures larger than this load as shrunk copies (see ``texture_path``): twice
+        the image's longer side, within [256, 1024]; a texture seen whole fills at most the
+        image, so more texels would only be skipped by the renderer's sampling."""
+        return max(256, min(1024, 2 * max(self.width, self.height)))
 
     def _texture_id(self, tex) -> int:
-        path = texture_path(tex, self.MAX_TEXTURE_SIDE)
+        path = texture_path(tex, self.max_texture_side)
         if path not in self._textures:
             self._textures[path] = self._p.loadTexture(path, physicsClientId=self.client)
         return self._textures[path]

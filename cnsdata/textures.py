@@ -303,7 +303,7 @@ def texture_path(spec: TextureSpec, max_side: int | None = None) -> str:
 
     With ``max_side``, an image texture larger than that is replaced by a cached copy shrunk
     to fit (area interpolation, aspect kept): decoding a 2048 x 2048 texture in the renderer
-    costs tens of milliseconds, and no image this tool renders (512 px at most) resolves more.
+    costs tens of milliseconds (the renderer passes twice its image size).
     """
     if spec.kind != "procedural":
         path = resolve_image_path(spec)
