@@ -252,6 +252,9 @@ class ShardWriter:
         for name, T in sorted(s.objects.items()):
             self._write("/tf", _transform(T, WORLD_FRAME, name, t), t, seq)
         self.count += 1
+        # One chunk per sample: a reader that wants some samples only (a loader worker) skips
+        # the chunks of the others without decompressing them.
+        self._writer.flush()
 
     def close(self) -> str:
         """Finish, fsync, rename into place; returns the shard's sha256."""

@@ -79,3 +79,64 @@ def test_records_only(shard):
     found, count = read_pairs(shard, images=False)
     assert count == 7 and [found[i][0] for i in range(count)] == [r for r, _ in ref]
     assert all(found[i][1] == (None, None) for i in range(count))
+
+
+def _write(path, n, per_sample_chunks=True, seed=0):
+    rng = np.random.default_rng(seed)
+    K = Intrinsics.canonical(16)
+    with ShardWriter(path, {"recipe_hash": "x"}, **({} if per_sample_chunks else {"chunk_size": 3000})) as w:
+        if not per_sample_chunks:  # chunks cut by size only, across samples (older shards)
+            w._writer.flush = lambda: None
+        for i in range(n):
+            imgs = [encode_image(rng.integers(0, 256, (16, 16, 3), dtype=np.uint8), "png") for _ in range(2)]
+            w.add(Sample(index=50 + i, sample_id=f"s{i}", scene_id="sc", split="train", d_star=1.0,
+                         label=rng.normal(size=6), T_world_des=np.eye(4), T_world_cur=np.eye(4), K=K, codec="png",
+                         desired_image=imgs[0], current_image=imgs[1], objects={"object_0": np.eye(4)}))
+    return path
+
+
+@pytest.mark.parametrize("per_sample_chunks", [True, False])
+def test_a_subset_reads_as_from_the_whole_file_and_skips_other_chunks(tmp_path, monkeypatch, per_sample_chunks):
+    import cnstrain.data.mcap_read as mr
+
+    path = _write(tmp_path / "s.mcap", 12, per_sample_chunks)
+    ref = reference(path)
+    calls = []
+    real = mr._decompress
+    monkeypatch.setattr(mr, "_decompress", lambda *a: calls.append(1) or real(*a))
+    whole, count = read_pairs(path)
+    chunks = len(calls)
+    assert count == 12 and [whole[i] for i in range(12)] == ref
+    if per_sample_chunks:
+        assert chunks == 12  # one chunk per sample
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        want = set(rng.choice(12, int(rng.integers(1, 12)), replace=False).tolist())
+        calls.clear()
+        some, count = read_pairs(path, want)
+        assert count == 12 and sorted(some) == sorted(want) and all(some[i] == ref[i] for i in want)
+        assert len(calls) <= chunks
+        if per_sample_chunks:
+            assert len(calls) == len(want)  # only the wanted samples' chunks are decompressed
+
+
+def test_flipped_bytes_in_a_subset_read_are_errors_or_harmless(tmp_path):
+    path = _write(tmp_path / "s.mcap", 8)
+    data = path.read_bytes()
+    want = {1, 4, 5}
+    truth = read_pairs(path, want)
+    rng = np.random.default_rng(3)
+    errors = 0
+    for k, at in enumerate(rng.choice(len(data), 80, replace=False)):
+        bad = tmp_path / f"flip{k}.mcap"
+        damaged = bytearray(data)
+        damaged[at] ^= 0x5A
+        bad.write_bytes(bytes(damaged))
+        try:
+            got = read_pairs(bad, want)
+        except ShardError as exc:
+            assert str(bad) in str(exc)
+            errors += 1
+        else:
+            assert got == truth, f"byte {at} changed the samples silently"
+    assert errors > 5

@@ -4,7 +4,11 @@ The ``mcap`` library builds a Python object per record; at ~12 messages per samp
 about as much as decoding a 128 px image pair. This reader walks the data section with
 ``struct`` (MCAP spec: https://mcap.dev/spec), decompresses each chunk once, checks its CRC,
 and keeps only ``/sample`` records and the two ``/current/image`` and ``/desired/image``
-payloads of the samples asked for. A sample is the group of consecutive messages sharing a
+payloads of the samples asked for. When only some samples are asked for (each loader worker
+asks for its own), chunks that hold none of their messages are skipped undecompressed: the
+message index records that follow each chunk give its messages' log times, and the summary
+section gives the channels, so a worker of a multi-worker loader pays the decompression and
+CRC of its own samples only (the writer ends a chunk after each sample). A sample is the group of consecutive messages sharing a
 ``log_time`` (the shard contract), exactly as :func:`cnsdata.shards.iter_raw_groups` groups
 them; tests check both readers agree. Any structural problem is a :class:`ShardError` naming
 the file.
@@ -22,7 +26,7 @@ from pathlib import Path
 from cnsdata.errors import ShardError
 
 MAGIC = b"\x89MCAP0\r\n"
-OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_DATA_END = 0x04, 0x05, 0x06, 0x0F
+OP_FOOTER, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_MESSAGE_INDEX, OP_DATA_END = 0x02, 0x04, 0x05, 0x06, 0x07, 0x0F
 TOPICS = {"/sample": 0, "/current/image": 1, "/desired/image": 2}
 
 _record = struct.Struct("<BQ")  # opcode, content length
@@ -45,6 +49,37 @@ def _decompress(kind: str, data: memoryview, size: int) -> bytes:
     raise ValueError(f"unknown chunk compression {kind!r}")
 
 
+class _NoIndex(Exception):
+    """The file lacks what selective reading needs: read it whole instead."""
+
+
+def _channel_topic(buf, body: int) -> tuple[int, str]:
+    cid = _u16.unpack_from(buf, body)[0]
+    n = _u32.unpack_from(buf, body + 4)[0]
+    return cid, bytes(buf[body + 8 : body + 8 + n]).decode()
+
+
+def _summary_channels(buf) -> dict[int, int]:
+    """Channel id -> TOPICS slot from the summary section (footer -> summary start)."""
+    end = len(buf) - len(MAGIC)
+    foot = end - 9 - 20
+    if foot < 8 or buf[foot] != OP_FOOTER or bytes(buf[end:]) != MAGIC:
+        raise _NoIndex
+    start = _u64.unpack_from(buf, foot + 9)[0]
+    if not 8 <= start < foot:
+        raise _NoIndex
+    slots, pos = {}, start
+    while pos < foot:
+        op, length = _record.unpack_from(buf, pos)
+        if op == OP_CHANNEL:
+            cid, topic = _channel_topic(buf, pos + 9)
+            slots[cid] = TOPICS.get(topic, -1)
+        pos += 9 + length
+    if 0 not in slots.values():
+        raise _NoIndex
+    return slots
+
+
 class _Walker:
     def __init__(self, want, validate_crcs: bool, images: bool = True):
         self.want, self.validate = want, validate_crcs
@@ -54,6 +89,47 @@ class _Walker:
         self.time = None
         self.group: list | None = None  # [sample json bytes, current payload, desired payload]
         self.found: dict[int, list] = {}
+        # Selective mode (set by select()): sample positions come from the message indexes,
+        # keyed by log time, instead of from counting groups.
+        self.time_pos: dict[int, int] | None = None
+        self.last_sample_time = -1
+        self.skipped = 0
+
+    def select(self, buf) -> None:
+        """Prepare to skip chunks that hold no wanted sample (raises _NoIndex if it cannot)."""
+        self.topic_slot = _summary_channels(buf)
+        self.time_pos = {}
+
+    def _chunk_needed(self, buf, pos: int, end: int) -> bool:
+        """In selective mode: read the message index records after a chunk (from ``pos``),
+        number the samples they reveal, and say whether the chunk holds a wanted one."""
+        times, sample_times = set(), []
+        sample_cids = {c for c, slot in self.topic_slot.items() if slot == 0}
+        while pos + 9 <= end:
+            op, length = _record.unpack_from(buf, pos)
+            if op != OP_MESSAGE_INDEX:
+                break
+            body = pos + 9
+            cid = _u16.unpack_from(buf, body)[0]
+            n = _u32.unpack_from(buf, body + 2)[0] // 16
+            entries = struct.unpack_from(f"<{2 * n}Q", buf, body + 6)
+            ts = entries[0::2]
+            times.update(ts)
+            if cid in sample_cids:
+                sample_times.extend(ts)
+            pos = body + length
+        if not times:
+            raise _NoIndex  # a chunk without message indexes: count groups instead
+        for t in sample_times:
+            # Positions are file order; the index lists log times: they agree only while the
+            # sample times increase (the shard contract). Otherwise count groups instead.
+            if t <= self.last_sample_time:
+                raise _NoIndex
+            self.last_sample_time = t
+            self.count += 1
+            self.time_pos[t] = self.count
+        want = self.want
+        return any(self.time_pos.get(t, -1) in want for t in times)
 
     def records(self, buf, start: int, end: int) -> bool:
         """Walk the records in ``buf[start:end]``; True once the data-end record is met.
@@ -72,10 +148,14 @@ class _Walker:
                 cid, _seq, log_time, _pub = unpack_message(buf, body)
                 if log_time != self.time:
                     self.time = log_time
-                    self.count += 1
+                    if self.time_pos is None:
+                        self.count += 1
+                        at = self.count
+                    else:
+                        at = self.time_pos.get(log_time, -1)
                     self.group = None
-                    if want is None or self.count in want:
-                        self.group = self.found[self.count] = [None, None, None]
+                    if want is None or at in want:
+                        self.group = self.found.setdefault(at, [None, None, None])
                 if self.group is not None:
                     slot = topic_slot.get(cid)
                     if slot is None:
@@ -83,11 +163,12 @@ class _Walker:
                     if 0 <= slot <= last_slot:
                         self.group[slot] = bytes(buf[body + 22 : pos])
             elif op == OP_CHANNEL:
-                cid = _u16.unpack_from(buf, body)[0]
-                n = _u32.unpack_from(buf, body + 4)[0]
-                topic = bytes(buf[body + 8 : body + 8 + n]).decode()
+                cid, topic = _channel_topic(buf, body)
                 topic_slot[cid] = TOPICS.get(topic, -1)
             elif op == OP_CHUNK:
+                if self.time_pos is not None and not self._chunk_needed(buf, pos, end):
+                    self.skipped += 1
+                    continue
                 _t0, _t1, size, crc, n = _chunk.unpack_from(buf, body)
                 kind = bytes(buf[body + 32 : body + 32 + n]).decode()
                 dlen = _u64.unpack_from(buf, body + 32 + n)[0]
@@ -105,11 +186,16 @@ class _Walker:
         return False
 
 
-def read_pairs(path: str | Path, want: set[int] | None = None, validate_crcs: bool = True, images: bool = True):
+def read_pairs(path: str | Path, want: set[int] | None = None, validate_crcs: bool = True, images: bool = True,
+               whole: bool = False):
     """Read one shard: ``(found, count)`` where ``found[i] = (record, (current, desired))``
     for each wanted sample position i (file order; all when ``want`` is None), ``record`` the
     parsed ``/sample`` JSON and the images their ``foxglove.CompressedImage`` payloads (None
-    with ``images=False``), and ``count`` the number of samples in the file."""
+    with ``images=False``), and ``count`` the number of samples in the file.
+
+    With ``want``, chunks holding none of the wanted samples are skipped, so damage in them
+    goes unseen; ``whole=True`` reads and checks every chunk anyway (the loader's skip-corrupt
+    mode, whose decision to drop a shard must not depend on which samples a worker wants)."""
     path = Path(path)
     try:
         with open(path, "rb") as f:
@@ -122,17 +208,32 @@ def read_pairs(path: str | Path, want: set[int] | None = None, validate_crcs: bo
                     if buf[:8] != MAGIC:
                         raise ValueError("no MCAP magic")
                     w = _Walker(want, validate_crcs, images)
-                    if not w.records(buf, 8, len(buf)):
+                    if want is not None and not whole:
+                        try:
+                            w.select(buf)
+                            if not w.records(buf, 8, len(buf)):
+                                raise ValueError("no data-end record (truncated file)")
+                        except _NoIndex:
+                            w = _Walker(want, validate_crcs, images)  # read it whole
+                            if not w.records(buf, 8, len(buf)):
+                                raise ValueError("no data-end record (truncated file)")
+                    elif not w.records(buf, 8, len(buf)):
                         raise ValueError("no data-end record (truncated file)")
                 finally:
                     buf.release()
+        count = w.count + 1
+        if want is not None and any(0 <= i < count and i not in w.found for i in want):
+            missing = sorted(i for i in want if 0 <= i < count and i not in w.found)
+            raise ValueError(f"sample {missing[0]} has no message")
         found = {}
         for i, (rec, cur, des) in w.found.items():
+            if i < 0:
+                continue
             if rec is None or (images and (cur is None or des is None)):
                 missing = [t for t, v in zip(TOPICS, (rec, cur, des)) if v is None]
                 raise ValueError(f"sample {i} has no {', '.join(missing)} message")
             found[i] = (json.loads(rec), (cur, des))
-        return found, w.count + 1
+        return found, count
     except FileNotFoundError:
         raise ShardError("shard file is missing", path) from None
     except Exception as exc:  # struct, zstd, json and our own ValueErrors mean the same here

@@ -66,7 +66,7 @@ class SlotReader:
         self.loaded[w] = got
 
     def _read(self, ref, want: dict[int, int]) -> dict[int, tuple]:
-        found, count = read_pairs(ref.path, set(want), self.cfg.validate_crcs)
+        found, count = read_pairs(ref.path, set(want), self.cfg.validate_crcs, whole=self.cfg.skip_corrupt)
         if count != ref.samples:
             raise ShardError(f"holds {count} samples but the manifest lists {ref.samples}", ref.path)
         return {want[o]: payload for o, payload in found.items()}
