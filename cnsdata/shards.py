@@ -45,7 +45,7 @@ from scipy.spatial.transform import Rotation
 from . import __version__
 from .errors import ShardError
 from .fileio import file_sha256, fsync_dir
-from .geometry import Intrinsics
+from .geometry import Intrinsics, quat_from_matrix
 
 LIBRARY = f"cnsv2-pipeline/{__version__}"
 """Fixed writer identity: the same recipe and seed give byte-identical shards."""
@@ -168,8 +168,7 @@ def _transform(T: np.ndarray, parent: str, child: str, t_ns: int) -> FrameTransf
     m = FrameTransform(parent_frame_id=parent, child_frame_id=child)
     _stamp(m, t_ns)
     m.translation.x, m.translation.y, m.translation.z = (float(v) for v in T[:3, 3])
-    q = Rotation.from_matrix(T[:3, :3]).as_quat()  # x, y, z, w
-    m.rotation.x, m.rotation.y, m.rotation.z, m.rotation.w = (float(v) for v in q)
+    m.rotation.x, m.rotation.y, m.rotation.z, m.rotation.w = quat_from_matrix(T[:3, :3])
     return m
 
 

@@ -88,3 +88,17 @@ def test_intrinsics_scaling_keeps_the_field_of_view():
     np.testing.assert_allclose(K.fov_deg()[0], np.degrees(2 * np.arctan(0.5)))
     p = np.array([[0.1, -0.2, 0.9]])
     np.testing.assert_allclose(K.scaled(128, 96).project(p), K.project(p) * [128 / 512, 96 / 512])
+
+
+def test_quat_from_matrix_equals_scipy_up_to_sign():
+    from cnsdata.geometry import quat_from_matrix
+
+    rots = list(Rotation.random(300, random_state=5)) + [Rotation.from_rotvec(np.pi * np.eye(3)[i]) for i in range(3)]
+    rots += [Rotation.identity(), Rotation.from_rotvec([np.pi - 1e-9, 0, 0])]
+    for r in rots:
+        q = np.array(quat_from_matrix(r.as_matrix()))
+        ref = r.as_quat()
+        ref = ref if ref[3] >= 0 else -ref
+        assert q[3] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
+        assert np.allclose(q, ref, atol=1e-9) or (abs(q[3]) < 1e-9 and np.allclose(q, -ref, atol=1e-9))
+        assert np.allclose(Rotation.from_quat(q).as_matrix(), r.as_matrix(), atol=1e-12)

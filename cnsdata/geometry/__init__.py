@@ -23,6 +23,7 @@ from .se3 import (
     make_pose,
     pose_errors,
     relative_pose,
+    quat_from_matrix,
     rotvec,
     se3_exp,
 )
