@@ -67,7 +67,7 @@ def summarise(runs: dict[str, dict[int, Path]], report_steps: list[int], smooth:
     table = {}
     curves = {}
     for variant, by_seed in runs.items():
-        rows = {"train_loss": {}, "val_loss": {}}
+        rows = {"train_loss": {}, "val_loss": {}, "val_loss_norm": {}, "val_loss_dir": {}}
         curves[variant] = {}
         for seed, run_dir in by_seed.items():
             m = read_metrics(run_dir)
@@ -80,6 +80,9 @@ def summarise(runs: dict[str, dict[int, Path]], report_steps: list[int], smooth:
                 rows["train_loss"].setdefault(s, []).append(_value_at(ts, tl, s))
                 if len(vs):
                     rows["val_loss"].setdefault(s, []).append(_value_at(vs, vl, s))
+                    for part in ("val_loss_norm", "val_loss_dir"):
+                        ys = np.array([r.get(part, np.nan) for r in va])
+                        rows[part].setdefault(s, []).append(_value_at(vs, ys, s))
         table[variant] = {
             kind: {str(s): {"mean": float(np.nanmean(v)), "std": float(np.nanstd(v)), "n": len(v)} for s, v in per.items()}
             for kind, per in rows.items()
@@ -104,8 +107,11 @@ def write_outputs(out: Path, recipe: AblationRecipe, runs, report_steps, summary
     (out / "ablation.json").write_text(json.dumps(data, indent=1) + "\n")
     lines = [f"# Ablation {recipe.name}", "", f"Seeds: {', '.join(map(str, recipe.seeds))}. Mean ± std over seeds; "
              f"training loss smoothed over {recipe.smooth} logged points.", ""]
-    for kind in ("train_loss", "val_loss"):
-        lines += [f"## {kind.replace('_', ' ')}", "", "| variant | " + " | ".join(f"step {s}" for s in report_steps) + " |",
+    titles = {"train_loss": "training loss", "val_loss": "validation loss",
+              "val_loss_norm": "validation loss, norm term (L1 on the log-norm)",
+              "val_loss_dir": "validation loss, direction term (1 - cos)"}
+    for kind, title in titles.items():
+        lines += [f"## {title}", "", "| variant | " + " | ".join(f"step {s}" for s in report_steps) + " |",
                   "|---|" + "---|" * len(report_steps)]
         for variant, t in summary["table"].items():
             cells = [f"{t[kind][str(s)]['mean']:.4f} ± {t[kind][str(s)]['std']:.4f}" if str(s) in t[kind] else "–" for s in report_steps]

@@ -32,6 +32,10 @@ def test_ablation_runs_every_variant_and_seed_and_summarises(tmp_path):
         losses = [next(r["loss"] for r in read_metrics(out / "runs" / f"{variant}-seed{s}") if r.get("step") == 4 and "loss" in r) for s in (0, 1)]
         assert abs(t["train_loss"]["4"]["mean"] - sum(losses) / 2) < 1e-9 and t["train_loss"]["4"]["n"] == 2
         assert t["val_loss"]["4"]["n"] == 2
+        vals = [[r for r in read_metrics(out / "runs" / f"{variant}-seed{s}") if r.get("step") == 4 and "val_loss" in r][0] for s in (0, 1)]
+        for part in ("val_loss_norm", "val_loss_dir"):
+            assert abs(t[part]["4"]["mean"] - sum(v[part] for v in vals) / 2) < 1e-9
+        assert abs(t["val_loss"]["4"]["mean"] - t["val_loss_norm"]["4"]["mean"] - t["val_loss_dir"]["4"]["mean"]) < 1e-6
     assert "| tiny-P |" in (out / "ablation.md").read_text()
     assert json.loads((out / "ablation.json").read_text())["seeds"] == [0, 1]
     img = cv2.imread(str(out / "ablation.png"))
