@@ -292,6 +292,12 @@ def _check_recipe(run_dir: Path, recipe: TrainRecipe, main: bool) -> None:
     path = run_dir / "recipe.json"
     if path.exists():
         started = json.loads(path.read_text())
+        try:  # keys added since the run started take their defaults, as the run had them
+            from cnsdata.config import from_dict
+
+            started = from_dict(TrainRecipe, started, path).to_dict()
+        except UserError:
+            pass  # keys that no longer exist: compare as stored, and list them
         diff = recipe_differences(started, recipe.to_dict())
         if diff:
             raise UserError(f"was started with a different recipe; differing keys: {', '.join(diff)}", run_dir)

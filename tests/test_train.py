@@ -224,3 +224,18 @@ def test_wall_clock_budget_stops_early_with_a_checkpoint_and_stays_stopped(datas
     assert losses(run)[-1][0] == out["step"]  # the last step is logged
     again = fit(r, run, progress=False)
     assert again["step"] == out["step"] and again.get("resumed")
+
+
+def test_a_run_started_before_a_key_existed_resumes(dataset, tmp_path):
+    import json
+
+    r = load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "train.checkpoint_every=2"))
+    run = tmp_path / "run"
+    fit(r, run, progress=False)
+    stored = json.loads((run / "recipe.json").read_text())
+    del stored["train"]["max_minutes"], stored["train"]["init_from"]  # as an older version wrote it
+    (run / "recipe.json").write_text(json.dumps(stored))
+    assert fit(r, run, progress=False)["resumed"]  # same recipe: nothing to do, no refusal
+    other = load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "train.checkpoint_every=2", "train.max_minutes=5"))
+    with pytest.raises(UserError, match="train.max_minutes"):
+        fit(other, run, progress=False)
