@@ -122,7 +122,8 @@ class TrainConfig:
     keep_last: int = 3
     """Complete checkpoints kept besides the best one."""
     threads: int = 0
-    """torch intra-op threads (0: torch's default). Bit-exact resumption needs the same value."""
+    """torch intra-op threads (0: torch's default, or with DAgger collectors on the CPU the
+    cores less one per collector). Bit-exact resumption needs the same value."""
     init_from: str = ""
     """Start from these weights instead of a fresh initialisation (fine-tuning): a run
     directory (its latest complete checkpoint), a checkpoint directory or a model.safetensors.

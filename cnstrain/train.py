@@ -341,6 +341,11 @@ def fit(recipe: TrainRecipe, run_dir: str | Path, progress: bool = True) -> dict
     t_cfg = recipe.train
     if t_cfg.threads:
         torch.set_num_threads(t_cfg.threads)
+    elif recipe.dagger.enabled and pick_device(recipe).type == "cpu":
+        # The collectors render and run the policy on the same cores: leave them theirs.
+        # Oversubscribed, the trainer's thread pool stalls whenever one thread is preempted
+        # (measured: 6.6 against 40 samples/s with 2 threads beside one collector on 2 cores).
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) - recipe.dagger.workers))
     device = pick_device(recipe)
     dist = init_distributed(device)
     autocast_for(recipe, device)  # fail early on an impossible AMP mode
