@@ -344,7 +344,7 @@ def fit(recipe: TrainRecipe, run_dir: str | Path, progress: bool = True) -> dict
     elif recipe.dagger.enabled and pick_device(recipe).type == "cpu":
         # The collectors render and run the policy on the same cores: leave them theirs.
         # Oversubscribed, the trainer's thread pool stalls whenever one thread is preempted
-        # (measured: 6.6 against 40 samples/s with 2 threads beside one collector on 2 cores).
+        # (measured beside one collector on 2 cores: 6.6 samples/s with 2 threads, 33 with 1).
         torch.set_num_threads(max(1, (os.cpu_count() or 1) - recipe.dagger.workers))
     device = pick_device(recipe)
     dist = init_distributed(device)
