@@ -65,6 +65,15 @@ def main():
             two = run(px, 2, shards, per_shard, per_scene, tmp, codec)
             print(f"{px:>4} {per_scene:>11} {codec:>5} {one['pairs_per_s']:>17.1f} {two['pairs_per_s']:>18.1f} {two['pairs_per_s'] / one['pairs_per_s']:>8.2f}x "
                   f"{two['steady'] / one['steady']:>15.2f}x {one['render_share']:>17.0%} {1 - one['render_share']:>13.0%}")
+    # The shipped recipes' settings: cpu-128 (128 px jpeg, 10 pairs per scene) and paper
+    # (512 px jpeg, 16 pairs per scene).
+    for name, px, shards, per_shard, per_scene in (("cpu-128", 128, 8, 60, 10), ("paper", 512, 4, 16, 16)):
+        if a.quick:
+            per_shard //= 2
+        one = run(px, 1, shards, per_shard, per_scene, tmp, "jpeg")
+        two = run(px, 2, shards, per_shard, per_scene, tmp, "jpeg")
+        print(f"{px:>4} {per_scene:>11} {'jpeg':>5} {one['pairs_per_s']:>17.1f} {two['pairs_per_s']:>18.1f} {two['pairs_per_s'] / one['pairs_per_s']:>8.2f}x "
+              f"{two['steady'] / one['steady']:>15.2f}x {one['render_share']:>17.0%} {1 - one['render_share']:>13.0%}  ({name} settings)")
     shutil.rmtree(tmp, ignore_errors=True)
 
 
