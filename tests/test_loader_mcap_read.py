@@ -54,24 +54,29 @@ def test_truncated_file_is_an_error_naming_it(shard, tmp_path):
             read_pairs(bad)
 
 
-def test_flipped_bytes_are_errors_or_harmless(shard, tmp_path):
-    data = shard.read_bytes()
-    truth = read_pairs(shard)
-    rng = np.random.default_rng(1)
+def flip_bytes(path, tmp_path, count, seed, want=None) -> int:
+    """Flip single bytes of ``path`` one at a time; each read is an error naming the file or
+    the same samples as the intact file. Returns how many were errors."""
+    data = path.read_bytes()
+    truth = read_pairs(path, want)
     errors = 0
-    for k, at in enumerate(rng.choice(len(data), 60, replace=False)):
+    for k, at in enumerate(np.random.default_rng(seed).choice(len(data), count, replace=False)):
         bad = tmp_path / f"flip{k}.mcap"
         damaged = bytearray(data)
         damaged[at] ^= 0x5A
         bad.write_bytes(bytes(damaged))
         try:
-            got = read_pairs(bad)
+            got = read_pairs(bad, want)
         except ShardError as exc:
             assert str(bad) in str(exc)
             errors += 1
         else:
             assert got == truth, f"byte {at} changed the samples silently"
-    assert errors > 10
+    return errors
+
+
+def test_flipped_bytes_are_errors_or_harmless(shard, tmp_path):
+    assert flip_bytes(shard, tmp_path, 60, seed=1) > 10
 
 
 def test_records_only(shard):
@@ -121,22 +126,4 @@ def test_a_subset_reads_as_from_the_whole_file_and_skips_other_chunks(tmp_path, 
 
 
 def test_flipped_bytes_in_a_subset_read_are_errors_or_harmless(tmp_path):
-    path = _write(tmp_path / "s.mcap", 8)
-    data = path.read_bytes()
-    want = {1, 4, 5}
-    truth = read_pairs(path, want)
-    rng = np.random.default_rng(3)
-    errors = 0
-    for k, at in enumerate(rng.choice(len(data), 80, replace=False)):
-        bad = tmp_path / f"flip{k}.mcap"
-        damaged = bytearray(data)
-        damaged[at] ^= 0x5A
-        bad.write_bytes(bytes(damaged))
-        try:
-            got = read_pairs(bad, want)
-        except ShardError as exc:
-            assert str(bad) in str(exc)
-            errors += 1
-        else:
-            assert got == truth, f"byte {at} changed the samples silently"
-    assert errors > 5
+    assert flip_bytes(_write(tmp_path / "s.mcap", 8), tmp_path, 80, seed=3, want={1, 4, 5}) > 5
