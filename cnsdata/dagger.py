@@ -143,7 +143,7 @@ class Collector:
         """Run episode n; add its samples to ``writer``; returns the number of samples."""
         from .generate import pair_label, scene_scale_of, scene_split
         from .policy import Observation, PBVSOracle
-        from .sampling import VisibilityError, center_in_view, sample_visible_pair
+        from .sampling import VisibilityError, center_in_view, is_blank, sample_visible_pair
         from .scene import assemble_scene
         from .shards import Sample, encode_image
 
@@ -169,9 +169,12 @@ class Collector:
         des_bytes = encode_image(des.rgb, r.output.codec, r.output.jpeg_quality)
         beta = st.beta(self.checkpoint_step)
         expert = PBVSOracle()
+        objects = {f"object_{i}": o.T_world_mesh() for i, o in enumerate(spec.objects)}
         count = 0
         for step in range(st.max_steps):
             cur = self.renderer.render(T_cur, K, spec.light_for("current"))
+            if is_blank(cur.rgb):
+                break  # the camera sees nothing (against a surface, or past the scene): no sample, episode over
             label = pair_label(r, T_des, T_cur, d_star, K)
             obs = Observation(cur.rgb, des.rgb, K, d_star, T_cur, T_des)
             v_expert = expert.act(obs)
@@ -199,7 +202,7 @@ class Collector:
                     codec=r.output.codec,
                     desired_image=des_bytes,
                     current_image=encode_image(cur.rgb, r.output.codec, r.output.jpeg_quality),
-                    objects={f"object_{i}": o.T_world_mesh() for i, o in enumerate(spec.objects)},
+                    objects=objects,
                     episode={
                         "episode": eid,
                         "step": step,

@@ -96,3 +96,27 @@ def test_killing_the_collector_loses_at_most_its_unfinished_shard(trained):
     result = validate(dg, workers=1)
     assert result["ok"], result["problems"]
     assert all(w["shard"].endswith(".partial") for w in result["warnings"])
+
+
+def test_an_episode_ends_before_a_blank_current_image(trained, tmp_path, monkeypatch):
+    """A camera that sees nothing (against a surface, past the scene) ends the episode: no
+    blank image is stored, the episode's steps stay contiguous and validate passes."""
+    import cnsdata.sampling as sampling
+    from cnsdata.dagger import collect, load_dagger_recipe
+
+    real, seen = sampling.is_blank, []
+
+    def blank_from_step_3(rgb, *a, **k):
+        if sys._getframe(1).f_code.co_name == "episode":  # the collector's own check
+            seen.append(1)
+            return len(seen) > 3
+        return real(rgb, *a, **k)
+
+    monkeypatch.setattr(sampling, "is_blank", blank_from_step_3)
+    recipe, settings = load_dagger_recipe(trained["recipe"])
+    out = tmp_path / "dg"
+    assert collect(trained["run"], out, recipe, settings, episodes=1, quiet=True) == 3
+    samples = [s for e in read_manifest(out).shards for s in read_shard(out / "shards" / e.name, decode_images=False)]
+    assert [s.episode["step"] for s in samples] == [0, 1, 2]
+    result = validate(out, workers=1)
+    assert result["ok"], result["problems"]
