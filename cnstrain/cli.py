@@ -14,6 +14,7 @@ COMMANDS = [
     ("fit", "cnstrain.train", "train a policy from a recipe (resumes an existing run)"),
     ("ablate", "cnstrain.ablate", "run the S / P / M ablation over several seeds"),
     ("eval", "cnstrain.evaluate", "closed-loop servo benchmark of a policy in simulation"),
+    ("val", "cnstrain.val", "a recipe's validation loss for saved weights"),
 ]
 
 

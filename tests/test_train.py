@@ -239,3 +239,22 @@ def test_a_run_started_before_a_key_existed_resumes(dataset, tmp_path):
     other = load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "train.checkpoint_every=2", "train.max_minutes=5"))
     with pytest.raises(UserError, match="train.max_minutes"):
         fit(other, run, progress=False)
+
+
+def test_cnstrain_val_gives_the_val_loss_fit_logged(dataset, tmp_path):
+    import json
+
+    sets = overrides(dataset, "train.steps=4", "train.checkpoint_every=4", "train.val_every=4", "train.val_batches=2")
+    run = tmp_path / "run"
+    fit(load_train_recipe(TINY_P, sets), run, progress=False)
+    logged = [r for r in read_metrics(run) if "val_loss" in r][-1]
+    cmd = [sys.executable, "-m", "cnstrain", "val", str(TINY_P), str(run), "--json"]
+    for s in sets:
+        cmd += ["--set", s]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    row = json.loads(out.strip().splitlines()[-1])
+    assert row["weights"].endswith("step-00000004/model.safetensors")
+    for k in ("val_loss", "val_loss_norm", "val_loss_dir"):
+        assert abs(row[k] - logged[k]) < 1e-6
+    bad = subprocess.run([sys.executable, "-m", "cnstrain", "val", str(TINY_P), str(tmp_path / "nope")], capture_output=True, text=True)
+    assert bad.returncode != 0 and str(tmp_path / "nope") in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
