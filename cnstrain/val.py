@@ -23,10 +23,10 @@ from .train import Streams, validation_loss
 
 def val_losses(recipe_path: str, weights: list[str], overrides: list[str] = ()) -> list[dict]:
     recipe = load_train_recipe(recipe_path, list(overrides))
+    paths = [model_file(w) for w in weights]  # a wrong path fails before any data is read
     streams = Streams(recipe, 0, 1)
     out = []
-    for w in weights:
-        path = model_file(w)
+    for path in paths:
         model = load_model(path)
         if model.config.image_size != recipe.model.image_size:
             raise UserError(f"weights are for {model.config.image_size} px images, the recipe's model for {recipe.model.image_size}", path)

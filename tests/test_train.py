@@ -256,5 +256,5 @@ def test_cnstrain_val_gives_the_val_loss_fit_logged(dataset, tmp_path):
     assert row["weights"].endswith("step-00000004/model.safetensors")
     for k in ("val_loss", "val_loss_norm", "val_loss_dir"):
         assert abs(row[k] - logged[k]) < 1e-6
-    bad = subprocess.run([sys.executable, "-m", "cnstrain", "val", str(TINY_P), str(tmp_path / "nope")], capture_output=True, text=True)
+    bad = subprocess.run(cmd[:5] + [str(tmp_path / "nope")] + cmd[6:], capture_output=True, text=True)
     assert bad.returncode != 0 and str(tmp_path / "nope") in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
