@@ -264,12 +264,10 @@ def hull_points(path: str, max_points: int = 256) -> np.ndarray:
     """
     import io
 
-    from .fileio import atomic_write_bytes
+    from .fileio import atomic_write_bytes, file_cache_key
     from .textures import cache_dir
 
-    st = os.stat(path)
-    key = hashlib.sha256(f"{os.path.abspath(path)}|{st.st_size}|{st.st_mtime_ns}|{max_points}".encode()).hexdigest()[:32]
-    cached = cache_dir() / "hulls" / f"{key}.npy"
+    cached = cache_dir() / "hulls" / f"{file_cache_key(path, max_points)}.npy"
     pts = None
     if cached.is_file():
         try:

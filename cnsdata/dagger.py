@@ -169,7 +169,7 @@ class Collector:
         des_bytes = encode_image(des.rgb, r.output.codec, r.output.jpeg_quality)
         beta = st.beta(self.checkpoint_step)
         expert = PBVSOracle()
-        objects = {f"object_{i}": o.T_world_mesh() for i, o in enumerate(spec.objects)}
+        objects = spec.object_poses()
         count = 0
         for step in range(st.max_steps):
             cur = self.renderer.render(T_cur, K, spec.light_for("current"))

@@ -17,6 +17,14 @@ def file_sha256(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def file_cache_key(path: str | Path, *extra) -> str:
+    """A key for a cache entry derived from a file: its absolute path, size and modification
+    time, and ``extra`` (the derivation's parameters). Changes when the file does."""
+    st = os.stat(path)
+    text = "|".join([os.path.abspath(path), str(st.st_size), str(st.st_mtime_ns), *map(str, extra)])
+    return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
 def fsync_dir(path: str | Path) -> None:
     """fsync a directory, so a rename inside it is durable (best effort)."""
     try:

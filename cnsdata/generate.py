@@ -27,10 +27,11 @@ import numpy as np
 
 from . import __version__
 from .errors import UserError
+from .fileio import file_sha256
 from .geometry import invert_pose, normalized_label, relative_pose
 from .manifest import SHARD_DIR, Manifest, ShardEntry, add_shard, locked, read_manifest, manifest_path
 from .recipe import SPLITS, DataRecipe, load_data_recipe, recipe_from_dict
-from .shards import Sample, ShardWriter, encode_image, file_sha256
+from .shards import Sample, ShardWriter, encode_image
 
 PURPOSES = {"split": 1, "scene": 2, "poses": 3, "focal": 4}
 RENDERER_NAMES = {"tiny": "pybullet-tinyrenderer", "egl": "pybullet-egl"}
@@ -180,7 +181,7 @@ class ShardBuilder:
             rng = rng_for(r.seed, "scene", scene_index, attempt)
             spec = assemble_scene(rng, self.catalog, r.scene, r.scene_scale, split, scene_id)
             self.renderer.load_scene(spec, {self.catalog.name: self.catalog})
-            objects = {f"object_{i}": o.T_world_mesh() for i, o in enumerate(spec.objects)}  # shared by the samples
+            objects = spec.object_poses()  # shared by the scene's samples
             try:
                 samples = [self._sample(g, spec, split, renderer, stats, attempt, objects) for g in range(first, first + count)]
             except VisibilityError as exc:

@@ -256,6 +256,10 @@ class SceneSpec:
     textureless: bool = False
     version: int = SPEC_VERSION
 
+    def object_poses(self) -> dict[str, np.ndarray]:
+        """``object_<k>`` -> 4 x 4 mesh-frame pose, as the shards' /tf messages name them."""
+        return {f"object_{i}": o.T_world_mesh() for i, o in enumerate(self.objects)}
+
     def light_for(self, image: str) -> LightSpec:
         """The light of the ``"desired"`` or ``"current"`` image."""
         if image not in ("desired", "current"):

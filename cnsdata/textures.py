@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from .errors import UserError
-from .fileio import atomic_write_bytes
+from .fileio import atomic_write_bytes, file_cache_key
 
 PATTERNS = ("noise", "checker", "stripes", "gradient", "blobs", "cells")
 """Procedural pattern names, in the order :func:`sample_texture` indexes them."""
@@ -321,9 +321,15 @@ def texture_path(spec: TextureSpec, max_side: int | None = None) -> str:
 
 def _fitted(path: str, max_side: int) -> str:
     """``path``, or a cached PNG copy of it shrunk so that its longer side is ``max_side``."""
-    st = os.stat(path)
-    key = hashlib.sha256(f"{os.path.abspath(path)}|{st.st_size}|{st.st_mtime_ns}|{max_side}".encode()).hexdigest()[:24]
-    out = cache_dir() / "textures" / f"fit{max_side}-{key}.png"
+    return _fitted_for(path, file_cache_key(path, max_side), max_side)
+
+
+@lru_cache(maxsize=1024)
+def _fitted_for(path: str, key: str, max_side: int) -> str:
+    """The work of :func:`_fitted`, once per process and file version (``key``): deciding
+    that a texture is small enough means decoding it, which the renderer would otherwise
+    repeat at every scene that uses it."""
+    out = cache_dir() / "textures" / f"fit{max_side}-{key[:24]}.png"
     if out.is_file():
         return str(out)
     img = cv2.imread(path, cv2.IMREAD_UNCHANGED)

@@ -30,7 +30,8 @@ import numpy as np
 from .errors import ShardError
 from .geometry import Intrinsics, is_rotation, normalized_label, relative_pose
 from .manifest import SHARD_DIR, read_manifest
-from .shards import LIBRARY, REQUIRED_TOPICS, SCHEMAS, file_sha256, read_shard_info
+from .fileio import file_sha256
+from .shards import LIBRARY, REQUIRED_TOPICS, SCHEMAS, read_shard_info
 
 LABEL_TOL = 1e-6
 POSE_TOL = 1e-9

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import torch
 
+from cnsdata.config import from_dict
 from cnsdata.errors import UserError
 
 from .checkpoint import latest_checkpoint, load_checkpoint, prune, save_checkpoint
@@ -293,8 +294,6 @@ def _check_recipe(run_dir: Path, recipe: TrainRecipe, main: bool) -> None:
     if path.exists():
         started = json.loads(path.read_text())
         try:  # keys added since the run started take their defaults, as the run had them
-            from cnsdata.config import from_dict
-
             started = from_dict(TrainRecipe, started, path).to_dict()
         except UserError:
             pass  # keys that no longer exist: compare as stored, and list them
@@ -339,14 +338,14 @@ def fit(recipe: TrainRecipe, run_dir: str | Path, progress: bool = True) -> dict
     """Train (or resume) ``recipe`` in ``run_dir``; returns a summary of the run."""
     run_dir = Path(run_dir)
     t_cfg = recipe.train
+    device = pick_device(recipe)
     if t_cfg.threads:
         torch.set_num_threads(t_cfg.threads)
-    elif recipe.dagger.enabled and pick_device(recipe).type == "cpu":
+    elif recipe.dagger.enabled and device.type == "cpu":
         # The collectors render and run the policy on the same cores: leave them theirs.
         # Oversubscribed, the trainer's thread pool stalls whenever one thread is preempted
         # (measured beside one collector on 2 cores: 6.6 samples/s with 2 threads, 33 with 1).
         torch.set_num_threads(max(1, (os.cpu_count() or 1) - recipe.dagger.workers))
-    device = pick_device(recipe)
     dist = init_distributed(device)
     autocast_for(recipe, device)  # fail early on an impossible AMP mode
     _check_recipe(run_dir, recipe, dist.main)
@@ -439,13 +438,12 @@ def _trainer_state(step, streams, best_val, best_step, spent_s, recipe) -> dict:
 
 def _budget_spent(spent_s: float, budget_s: float, dist) -> bool:
     """Whether the wall-clock budget is spent; under DDP rank 0 decides for everyone."""
-    if not budget_s:
-        return False
-    flag = torch.tensor([1.0 if spent_s >= budget_s else 0.0])
-    if dist.world_size > 1:
-        import torch.distributed as tdist
+    if not budget_s or dist.world_size == 1:
+        return bool(budget_s) and spent_s >= budget_s
+    import torch.distributed as tdist
 
-        tdist.broadcast(flag, 0)
+    flag = torch.tensor([1.0 if spent_s >= budget_s else 0.0])
+    tdist.broadcast(flag, 0)
     return bool(flag.item())
 
 

@@ -16,7 +16,8 @@ from cnsdata.generate import generate
 from cnsdata.geometry import Intrinsics, normalized_label, relative_pose
 from cnsdata.manifest import read_manifest
 from cnsdata.recipe import load_data_recipe
-from cnsdata.shards import file_sha256, read_shard, read_shard_info
+from cnsdata.fileio import file_sha256
+from cnsdata.shards import read_shard, read_shard_info
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "recipes/data/tiny.toml"

@@ -92,19 +92,19 @@ class _Walker:
         # Selective mode (set by select()): sample positions come from the message indexes,
         # keyed by log time, instead of from counting groups.
         self.time_pos: dict[int, int] | None = None
+        self.sample_cids: set[int] = set()
         self.last_sample_time = -1
-        self.skipped = 0
 
     def select(self, buf) -> None:
         """Prepare to skip chunks that hold no wanted sample (raises _NoIndex if it cannot)."""
         self.topic_slot = _summary_channels(buf)
+        self.sample_cids = {c for c, slot in self.topic_slot.items() if slot == 0}
         self.time_pos = {}
 
     def _chunk_needed(self, buf, pos: int, end: int) -> bool:
         """In selective mode: read the message index records after a chunk (from ``pos``),
         number the samples they reveal, and say whether the chunk holds a wanted one."""
         times, sample_times = set(), []
-        sample_cids = {c for c, slot in self.topic_slot.items() if slot == 0}
         while pos + 9 <= end:
             op, length = _record.unpack_from(buf, pos)
             if op != OP_MESSAGE_INDEX:
@@ -115,7 +115,7 @@ class _Walker:
             entries = struct.unpack_from(f"<{2 * n}Q", buf, body + 6)
             ts = entries[0::2]
             times.update(ts)
-            if cid in sample_cids:
+            if cid in self.sample_cids:
                 sample_times.extend(ts)
             pos = body + length
         if not times:
@@ -167,7 +167,6 @@ class _Walker:
                 topic_slot[cid] = TOPICS.get(topic, -1)
             elif op == OP_CHUNK:
                 if self.time_pos is not None and not self._chunk_needed(buf, pos, end):
-                    self.skipped += 1
                     continue
                 _t0, _t1, size, crc, n = _chunk.unpack_from(buf, body)
                 kind = bytes(buf[body + 32 : body + 32 + n]).decode()

@@ -14,7 +14,6 @@ See docs/benchmark.md.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from cnsdata.errors import UserError
