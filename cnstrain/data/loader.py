@@ -35,6 +35,7 @@ from cnsdata.errors import UserError
 from .augment import AugmentConfig
 from .order import EpochPlan, apportion, epoch_end, num_blocks, rank_length, slot_blocks
 from .reader import SlotReader
+from .ring import BufferRing
 from .snapshot import Snapshot, take_snapshot
 
 STATE_FORMAT = "cnstrain.loader/1"
@@ -323,23 +324,31 @@ class StreamLoader:
         self.stream = stream
         self.num_workers = int(num_workers)
         self.dataloader_kwargs = dataloader_kwargs  # pin_memory, prefetch_factor, timeout, ...
+        self.last_ring: BufferRing | None = None  # the workers' buffer table of the last epoch run
 
     def __len__(self) -> int:
         return self.stream.batches_left()
 
     def __iter__(self) -> Iterator[dict]:
+        ring = self.last_ring = BufferRing(self.num_workers) if self.num_workers > 0 else None
+        self.stream.ring_table = None if ring is None else ring.table  # travels to the workers
         dl = DataLoader(
-            self.stream, batch_size=None, num_workers=self.num_workers, persistent_workers=False, **self.dataloader_kwargs
+            self.stream, batch_size=None, num_workers=self.num_workers, persistent_workers=False,
+            collate_fn=_as_sent, **self.dataloader_kwargs
         )
         it = iter(dl)
         try:
             for batch in it:
+                if ring is not None:
+                    ring.received(batch)
                 self.stream.advance(batch)
                 if batch["sample_id"]:  # a block whose samples were all skipped yields nothing
-                    yield batch
+                    yield _tensors(batch)
+                batch = None  # hold no reference while waiting for the next: its slot can be freed
         except UserError as exc:
             raise _one_line(exc) from None
         finally:
+            self.stream.ring_table = None
             # Stop workers now: left to the garbage collector (an error's traceback holds the
             # iterator, as does a loop left early) they wait out join timeouts of seconds.
             shutdown = getattr(it, "_shutdown_workers", None)
@@ -367,6 +376,22 @@ class StreamLoader:
 
     def load_state_dict(self, state: dict) -> None:
         self.stream.load_state_dict(state)
+
+
+ARRAY_KEYS = ("K", "d_star", "label", "index", "source", "position")
+
+
+def _as_sent(batch: dict) -> dict:
+    """The DataLoader's per-item conversion, which does nothing: the stream's small arrays stay
+    numpy until they reach the main process (see :func:`_tensors`)."""
+    return batch
+
+
+def _tensors(batch: dict) -> dict:
+    """The batch as documented in :class:`ShardStream`: the small numpy arrays as tensors (no copy)."""
+    for key in ARRAY_KEYS:
+        batch[key] = torch.from_numpy(batch[key])
+    return batch
 
 
 def _one_line(exc: UserError) -> UserError:

@@ -20,6 +20,7 @@ import json
 import mmap
 import os
 import struct
+import threading
 import zlib
 from pathlib import Path
 
@@ -35,13 +36,25 @@ _message = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish tim
 _u16, _u32, _u64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 
 
+_LOCAL = threading.local()
+
+
+def _zstd():
+    """One decompressor per thread (they are not thread-safe): making one allocates its
+    context, which cost about as much as decompressing a 128 px sample's chunk."""
+    d = getattr(_LOCAL, "zstd", None)
+    if d is None:
+        import zstandard
+
+        d = _LOCAL.zstd = zstandard.ZstdDecompressor()
+    return d
+
+
 def _decompress(kind: str, data: memoryview, size: int) -> bytes:
     if kind == "":
         return bytes(data)  # a copy: payloads must outlive the file mapping
     if kind == "zstd":
-        import zstandard
-
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+        return _zstd().decompress(data, max_output_size=size)
     if kind == "lz4":
         import lz4.frame
 

@@ -19,6 +19,7 @@ from .augment import sample_rng
 from .decode import decode_sample
 from .mcap_read import read_pairs
 from .order import EpochPlan, local_to_global, slot_positions
+from .ring import WorkerBuffers
 
 if TYPE_CHECKING:
     from .loader import ShardStream
@@ -41,7 +42,9 @@ class SlotReader:
         self.new_bad: list[str] = []
         self.seen = set(stream._corrupt_seen)  # a copy: the main process counts via advance()
         self.size = self.cfg.image_size
-        self.in_worker = get_worker_info() is not None
+        info = get_worker_info()
+        table = getattr(stream, "ring_table", None)  # set by StreamLoader for its workers
+        self.buffers = None if info is None or table is None else WorkerBuffers(table[info.id], info.id)
 
     def _load(self, w: int) -> None:
         lo, hi = int(self.plan.window_starts[w]), int(self.plan.window_starts[w + 1])
@@ -66,7 +69,10 @@ class SlotReader:
         self.loaded[w] = got
 
     def _read(self, ref, want: dict[int, int]) -> dict[int, tuple]:
-        found, count = read_pairs(ref.path, set(want), self.cfg.validate_crcs, whole=self.cfg.skip_corrupt)
+        # A worker that wants every sample of a shard (one worker, or a window's last shard)
+        # reads it whole: no message indexes to consult.
+        wanted = None if len(want) == ref.samples else set(want)
+        found, count = read_pairs(ref.path, wanted, self.cfg.validate_crcs, whole=self.cfg.skip_corrupt)
         if count != ref.samples:
             raise ShardError(f"holds {count} samples but the manifest lists {ref.samples}", ref.path)
         return {want[o]: payload for o, payload in found.items()}
@@ -91,13 +97,13 @@ class SlotReader:
             K0 = present[0][1][1]["K"]
             H, W = int(K0["height"]), int(K0["width"])
         n = len(present)
-        # In a worker, the images go straight into shared memory: the DataLoader then passes
-        # a handle to the main process instead of copying the pixels once more.
-        # (the same allocation torch's default_collate makes in workers: no copy at pickling).
-        proto = torch.empty(0, dtype=torch.uint8)
-        if self.in_worker:
-            pair = proto.new(proto._typed_storage()._new_shared(2 * n * 3 * H * W, device=proto.device))
-            pair = pair.resize_(2, n, 3, H, W)
+        # In a worker, the images go straight into shared memory, a buffer of the worker's
+        # ring (see .ring): the DataLoader then passes a handle to the main process instead of
+        # copying the pixels once more.
+        slot = None
+        if self.buffers is not None:
+            flat, slot = self.buffers.take(2 * n * 3 * H * W)
+            pair = flat.view(2, n, 3, H, W)
         else:
             pair = torch.empty((2, n, 3, H, W), dtype=torch.uint8)
         cur, des = pair[0].numpy(), pair[1].numpy()
@@ -125,7 +131,10 @@ class SlotReader:
         if len(keep) < n:  # each sample is decoded by one worker only, so this is consistent
             present = [present[i] for i in keep]
             pair = pair[:, keep]
-        return self._emit(present, [pair[0], pair[1]] if present else [], begin, stop)
+        out = self._emit(present, [pair[0], pair[1]] if present else [], begin, stop)
+        if slot is not None:
+            out["ring_slot"] = slot
+        return out
 
     def _emit(self, present, images, begin, stop) -> dict:
         n = len(present)
@@ -137,15 +146,17 @@ class SlotReader:
             cur = des = torch.zeros((0, 3, H, W), dtype=torch.uint8)
         corrupt, self.new_corrupt = self.new_corrupt, []
         bad, self.new_bad = self.new_bad, []
+        # Small arrays travel as numpy (pickled inline); a tensor would get a shared-memory
+        # segment and a file descriptor of its own. StreamLoader makes them tensors.
         return {
             "current": cur,
             "desired": des,
-            "K": torch.from_numpy(np.stack([it[2].K for _p, it in present]).astype(np.float32)) if n else torch.zeros((0, 3, 3)),
-            "d_star": torch.tensor([r["d_star"] for r in recs], dtype=torch.float32),
-            "label": torch.tensor([r["label"] for r in recs], dtype=torch.float32).reshape(n, 6),
-            "index": torch.tensor([r["index"] for r in recs], dtype=torch.int64),
-            "source": torch.tensor([it[0].source for _p, it in present], dtype=torch.int64),
-            "position": torch.tensor([p for p, _it in present], dtype=torch.int64),
+            "K": np.stack([it[2].K for _p, it in present]).astype(np.float32) if n else np.zeros((0, 3, 3), np.float32),
+            "d_star": np.array([r["d_star"] for r in recs], dtype=np.float32),
+            "label": np.array([r["label"] for r in recs], dtype=np.float32).reshape(n, 6),
+            "index": np.array([r["index"] for r in recs], dtype=np.int64),
+            "source": np.array([it[0].source for _p, it in present], dtype=np.int64),
+            "position": np.array([p for p, _it in present], dtype=np.int64),
             "sample_id": [r["sample_id"] for r in recs],
             "split": [r["split"] for r in recs],
             "epoch": self.epoch,
