@@ -118,7 +118,9 @@ class ShardStream(IterableDataset):
     broadcasts its shard list): construct the stream, call :meth:`next_epoch` and reach epoch
     ends on every rank together. A stream only one rank reads should be built with
     ``rank=0, world_size=1``.
-    Each yielded batch is a dict:
+    Each batch :class:`StreamLoader` hands out is a dict (iterated bare, the stream yields the
+    small fields K ... position as numpy arrays, which StreamLoader wraps as tensors, and
+    workers of a StreamLoader add a ``ring_slot`` that it removes):
 
     ==================  ===============================  ===================================
     key                 type                             content
