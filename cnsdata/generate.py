@@ -100,6 +100,8 @@ class ShardStats:
     scenes: int = 0
     wall_s: float = 0.0
     render_s: float = 0.0
+    assemble_s: float = 0.0  # drawing and settling scenes (physics)
+    load_s: float = 0.0  # building scenes in the renderer (visual bodies, textures)
     rejections: dict = dataclasses.field(default_factory=dict)
 
 
@@ -179,8 +181,12 @@ class ShardBuilder:
         scene_id = f"scene-{scene_index:07d}"
         for attempt in range(SCENE_ATTEMPTS):
             rng = rng_for(r.seed, "scene", scene_index, attempt)
+            t0 = time.perf_counter()
             spec = assemble_scene(rng, self.catalog, r.scene, r.scene_scale, split, scene_id)
+            t1 = time.perf_counter()
             self.renderer.load_scene(spec, {self.catalog.name: self.catalog})
+            stats.assemble_s += t1 - t0
+            stats.load_s += time.perf_counter() - t1
             objects = spec.object_poses()  # shared by the scene's samples
             try:
                 samples = [self._sample(g, spec, split, renderer, stats, attempt, objects) for g in range(first, first + count)]
@@ -328,6 +334,8 @@ def generate(
         totals.samples += s.samples
         totals.scenes += s.scenes
         totals.render_s += s.render_s
+        totals.assemble_s += s.assemble_s
+        totals.load_s += s.load_s
         totals.wall_s += s.wall_s
         for key, n in s.rejections.items():
             totals.rejections[key] = totals.rejections.get(key, 0) + n

@@ -124,8 +124,10 @@ def center_in_view(T_world_cam: np.ndarray, K: Intrinsics, center) -> bool:
 def is_blank(rgb: np.ndarray, min_std: float = 2.0) -> bool:
     """An image with (nearly) no contrast: every channel's standard deviation below
     ``min_std`` grey levels (measured on every 4th row and column, for speed)."""
-    sub = np.asarray(rgb)[::4, ::4].reshape(-1, 3).astype(np.float32)
-    return bool(sub.std(0).max() < min_std)
+    import cv2
+
+    _mean, std = cv2.meanStdDev(np.ascontiguousarray(np.asarray(rgb)[::4, ::4]))
+    return bool(std.max() < min_std)
 
 
 class VisibilityError(UserError):
@@ -164,7 +166,7 @@ def sample_visible_pair(renderer, spec, rng: np.random.Generator, cfg: PoseConfi
                 rejections["blank_image"] += 1
                 ok = False
                 break
-            fraction = float(np.mean(out.seg >= 1))
+            fraction = np.count_nonzero(out.seg >= 1) / out.seg.size
             if fraction == 0.0 or fraction < cfg.min_object_fraction:  # all background counts too
                 rejections["few_object_pixels"] += 1
                 ok = False

@@ -102,3 +102,17 @@ def test_quat_from_matrix_equals_scipy_up_to_sign():
         assert q[3] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
         assert np.allclose(q, ref, atol=1e-9) or (abs(q[3]) < 1e-9 and np.allclose(q, -ref, atol=1e-9))
         assert np.allclose(Rotation.from_quat(q).as_matrix(), r.as_matrix(), atol=1e-12)
+
+
+def test_rotvec_equals_scipy():
+    from cnsdata.geometry import rotvec
+
+    rots = list(Rotation.random(300, random_state=6))
+    rots += [Rotation.identity(), Rotation.from_rotvec([1e-14, -2e-14, 0]), Rotation.from_rotvec([0, 3e-7, 0])]
+    rots += [Rotation.from_rotvec((np.pi - 1e-9) * np.eye(3)[i]) for i in range(3)]
+    for r in rots:
+        np.testing.assert_allclose(rotvec(r.as_matrix()), r.as_rotvec(), atol=1e-9)
+    for i in range(3):  # at pi the sign of the axis is arbitrary; the rotation is not
+        got = rotvec(Rotation.from_rotvec(np.pi * np.eye(3)[i]).as_matrix())
+        assert abs(np.linalg.norm(got) - np.pi) < 1e-9
+        np.testing.assert_allclose(Rotation.from_rotvec(got).as_matrix(), Rotation.from_rotvec(np.pi * np.eye(3)[i]).as_matrix(), atol=1e-9)

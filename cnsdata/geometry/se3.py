@@ -39,8 +39,15 @@ def skew(w: np.ndarray) -> np.ndarray:
 
 
 def rotvec(R: np.ndarray) -> np.ndarray:
-    """theta * u of a rotation matrix (radians, theta in [0, pi])."""
-    return Rotation.from_matrix(R).as_rotvec()
+    """theta * u of a rotation matrix (radians, theta in [0, pi]), through the quaternion
+    (x, y, z, w >= 0): theta = 2 atan2(|xyz|, w), robust at 0 and at pi. Written out (scipy's
+    Rotation costs about 0.1 ms per call; every written sample's label needs one)."""
+    x, y, z, w = quat_from_matrix(R)
+    s = math.sqrt(x * x + y * y + z * z)
+    if s < 1e-12:  # theta = 2 atan2(s, w) = 2 s to rounding (w = 1)
+        return np.array([2.0 * x, 2.0 * y, 2.0 * z])
+    k = 2.0 * math.atan2(s, w) / s
+    return np.array([k * x, k * y, k * z])
 
 
 def quat_from_matrix(R: np.ndarray) -> tuple[float, float, float, float]:
