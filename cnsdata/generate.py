@@ -71,7 +71,7 @@ def library_versions() -> dict:
     import importlib.metadata as md
 
     out = {"python": platform.python_version(), "cnsv2-pipeline": __version__}  # cached: asked once per shard
-    for dist in ("numpy", "scipy", "pybullet", "trimesh", "opencv-python-headless", "mcap", "protobuf"):
+    for dist in ("numpy", "scipy", "pybullet", "trimesh", "opencv-python-headless", "isal", "mcap", "protobuf"):
         try:
             out[dist] = md.version(dist)
         except md.PackageNotFoundError:

@@ -27,6 +27,8 @@ from __future__ import annotations
 
 import json
 import os
+import struct
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -300,23 +302,51 @@ def decode_image(data: bytes) -> np.ndarray:
 
 
 def encode_image(rgb: np.ndarray, codec: str, jpeg_quality: int = 95) -> bytes:
+    """uint8 RGB [H, W, 3] -> png or jpeg bytes."""
+    if codec == "png":
+        return encode_png(rgb)
+    if codec != "jpeg":
+        raise ValueError(f"unknown codec {codec!r} (png or jpeg)")
     import cv2
 
     bgr = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)
-    if codec == "png":
-        # Huffman-only deflate after the SUB filter: on rendered images 5-10 % larger than
-        # zlib's default with adaptive filters and about 3x faster to encode (0.36 against
-        # 0.67 ms with adaptive filters at 128 px, 6.3 against 12.4 ms at 512 px;
-        # docs/performance.md).
-        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 3, cv2.IMWRITE_PNG_STRATEGY,
-                                             cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB])
-    elif codec == "jpeg":
-        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
-    else:
-        raise ValueError(f"unknown codec {codec!r} (png or jpeg)")
+    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
     if not ok:
         raise RuntimeError("image encoding failed")
     return buf.tobytes()
+
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _png_chunk(tag: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(data, zlib.crc32(tag)))
+
+
+def encode_png(rgb: np.ndarray) -> bytes:
+    """uint8 RGB [H, W, 3] -> an 8-bit RGB PNG: every row SUB-filtered (each byte minus the
+    one a pixel to its left), deflated by ISA-L at level 1.
+
+    On rendered images this is 3-4x faster than OpenCV's encoder with zlib (0.15 against
+    0.42 ms at 128 px, 1.7 against 6.9 ms at 512 px), about 6 % smaller, and decodes about
+    10 % faster (docs/performance.md). Deterministic on a machine; ISA-L picks CPU-specific
+    kernels at run time, which a public comparison found to give the same bytes on SSE4.2,
+    AVX and AVX2 hosts and different ones on CPUs without SSE4.2 (docs/data-format.md).
+    """
+    from isal import isal_zlib
+
+    a = np.asarray(rgb)
+    if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3:
+        raise ValueError(f"encode_png takes uint8 [H, W, 3], got {a.dtype} {a.shape}")
+    h, w, _ = a.shape
+    rows = a.reshape(h, w * 3)
+    filtered = np.empty((h, w * 3 + 1), np.uint8)
+    filtered[:, 0] = 1  # filter type SUB
+    filtered[:, 1:4] = rows[:, :3]
+    np.subtract(rows[:, 3:], rows[:, :-3], out=filtered[:, 4:])  # modulo 256
+    header = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)  # 8 bits, truecolour, deflate, no interlace
+    return (PNG_SIGNATURE + _png_chunk(b"IHDR", header) + _png_chunk(b"IDAT", isal_zlib.compress(filtered, 1))
+            + _png_chunk(b"IEND", b""))
 
 
 def _open_reader(path: Path, f, validate_crcs: bool):

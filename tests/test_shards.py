@@ -126,3 +126,23 @@ def test_manifest_add_and_read(tmp_path):
     back = read_manifest(tmp_path)
     assert [s.name for s in back.shards] == ["a.mcap", "b.mcap"]
     assert back.num_samples == 6 and back.complete
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 3), (1, 9, 3), (7, 1, 3), (37, 53, 3), (128, 128, 3)])
+def test_png_decodes_to_the_same_pixels_in_two_decoders(shape):
+    """The project's PNG writer against OpenCV's and Pillow's readers (independent code)."""
+    import io
+
+    import cv2
+    from PIL import Image
+
+    rng = np.random.default_rng(sum(shape))
+    rgb = rng.integers(0, 256, shape, dtype=np.uint8)
+    rgb[: shape[0] // 2] //= 16  # smooth and noisy parts: both deflate paths
+    data = encode_image(rgb, "png")
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    np.testing.assert_array_equal(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)[..., ::-1], rgb)
+    with Image.open(io.BytesIO(data)) as im:
+        assert im.mode == "RGB" and im.size == (shape[1], shape[0])
+        np.testing.assert_array_equal(np.asarray(im), rgb)
+    assert encode_image(rgb, "png") == data
