@@ -141,6 +141,17 @@ def _cpu_seconds() -> float:
     return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
 
+def _peak_rss_kib() -> float:
+    """This process's peak resident set (VmHWM). Not ru_maxrss: Linux carries the parent's
+    peak across fork + exec into it, so a child started by a big parent would report the
+    parent's."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return float(line.split()[1])
+    return float(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+
+
 def child(spec: dict) -> dict:
     import torch
     import webdataset as wds
@@ -171,7 +182,7 @@ def child(spec: dict) -> dict:
         "samples": n,
         "rate": n / wall,
         "cpu_us": (_cpu_seconds() - cpu0) / n * 1e6,
-        "main_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / mib,
+        "main_mib": _peak_rss_kib() / mib,
         "worker_mib": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / mib,
     }
 
