@@ -142,3 +142,15 @@ def test_ray_engine_gives_the_same_dataset(reference, tmp_path):
     pytest.importorskip("ray")
     generate(small_recipe(), tmp_path, workers=2, engine="ray", progress=False)
     assert shas(tmp_path) == shas(reference)
+
+
+def test_stats_split_the_worker_time(tmp_path):
+    """The benchmark's breakdown: scene assembly, loading into the renderer and the render
+    calls are disjoint parts of the shard-building time, each counted."""
+    from cnsdata.generate import ShardStats
+
+    stats = ShardStats()
+    generate(small_recipe(num_shards=1), tmp_path / "d", progress=False, stats=stats)
+    assert stats.samples == 8 and stats.scenes == 2
+    assert stats.assemble_s > 0 and stats.load_s > 0 and stats.render_s > 0
+    assert stats.assemble_s + stats.load_s + stats.render_s < stats.wall_s
