@@ -8,18 +8,25 @@ same shards as several sources, so an epoch is long enough that starting workers
 dominate). Then it prints samples per second of
 
 * ``decode ceiling``: OpenCV decoding the two images of every sample in a tight loop, one
-  thread, bytes already in memory (no I/O, no container, no tensors);
+  thread, bytes already in memory (no I/O, no container, no tensors); and the same with the
+  project's png decoder (``cnsdata.shards.sub_png_rows``: inflate and un-filter into RGB
+  planes), which the loader uses for png of the generator's kind;
 * ``webdataset``: the same samples written once to one tar per shard, read by webdataset
-  with the same decode and collation, through a DataLoader with W workers;
+  with the same collation, through a DataLoader with W workers, once decoding with OpenCV and
+  once with the project's decoder;
 * ``cnstrain``: ShardStream + StreamLoader with W workers (shuffled, CRCs checked);
 
 each over ``--epochs`` epochs with fresh workers per epoch (both loaders pay the same start
-cost). Beside wall-clock rates it prints CPU microseconds per sample (main process plus
-workers) and the decode share (ceiling CPU / loader CPU): on a shared machine the CPU
-figures are the steadier ones. All runs are repeated in interleaved rounds and the best of
-each is shown, so a burst of load elsewhere hits every column alike. Every loader run
-happens in its own subprocess so its peak memory (main process, and the largest worker) is
-its own. A last block shows peak memory as the epoch grows 4 times: it should stay flat.
+cost). Columns: *x ceiling* over the OpenCV ceiling; *x own ceil.* over the project decoder's;
+*x wds* over webdataset with the project's decoder (the same decode: the containers compared)
+and *x wds cv* over webdataset with OpenCV's; the time to the first batch and the rate after
+it over the OpenCV ceiling ("steady": what a long training epoch sees once its workers run;
+an epoch here is a few seconds, so start-up weighs more than in training); CPU microseconds
+per sample (main process plus workers): on a shared machine the CPU figures are the steadier
+ones. All runs are repeated in interleaved rounds and the best of each is shown, so a burst
+of load elsewhere hits every column alike. Every loader run happens in its own subprocess so
+its peak memory (main process, and the largest worker) is its own. A last block shows peak
+memory as the epoch grows 4 times: it should stay flat.
 """
 
 from __future__ import annotations
@@ -71,17 +78,33 @@ def raw_samples(ds: Path):
     return shards
 
 
-def decode_ceiling(shards, repeats: int = 1) -> tuple[float, float]:
-    """(samples per second, CPU microseconds per sample) of decoding both images, 1 thread."""
+def decode_ceiling(shards, decoder: str = "opencv", repeats: int = 1) -> tuple[float, float]:
+    """(samples per second, CPU microseconds per sample) of decoding both images, 1 thread.
+
+    ``decoder="opencv"``: ``cv2.imdecode`` (the issue's ceiling). ``"project"``: what the
+    loader does with png of the generator's kind, inflate and un-filter into RGB planes."""
     import cv2
 
+    from cnsdata.shards import sub_png_rows, unfilter_sub
+
     cv2.setNumThreads(1)
-    flat = [(np.frombuffer(c, np.uint8), np.frombuffer(d, np.uint8)) for rows in shards for _r, c, d in rows]
     t, c0 = time.perf_counter(), time.process_time()
-    for _ in range(repeats):
-        for c, d in flat:
-            cv2.imdecode(c, cv2.IMREAD_COLOR)
-            cv2.imdecode(d, cv2.IMREAD_COLOR)
+    if decoder == "opencv":
+        flat = [(np.frombuffer(c, np.uint8), np.frombuffer(d, np.uint8)) for rows in shards for _r, c, d in rows]
+        t, c0 = time.perf_counter(), time.process_time()
+        for _ in range(repeats):
+            for c, d in flat:
+                cv2.imdecode(c, cv2.IMREAD_COLOR)
+                cv2.imdecode(d, cv2.IMREAD_COLOR)
+    else:
+        flat = [(c, d) for rows in shards for _r, c, d in rows]
+        h, w = sub_png_rows(flat[0][0]).shape[:2]
+        planes = np.empty((3, h, w), np.uint8).transpose(1, 2, 0)
+        t, c0 = time.perf_counter(), time.process_time()
+        for _ in range(repeats):
+            for c, d in flat:
+                unfilter_sub(sub_png_rows(c), planes)
+                unfilter_sub(sub_png_rows(d), planes)
     n = repeats * len(flat)
     return n / (time.perf_counter() - t), (time.process_time() - c0) / n * 1e6
 
@@ -112,6 +135,20 @@ def _wds_decode(sample):
 
     meta = json.loads(sample["json"])
     imgs = [cv2.imdecode(np.frombuffer(sample[k], np.uint8), cv2.IMREAD_COLOR).transpose(2, 0, 1)[::-1] for k in ("current.png", "desired.png")]
+    return imgs[0], imgs[1], meta
+
+
+def _wds_decode_project(sample):
+    """The same with the project's png decoder (the loader's), for a container-only comparison."""
+    from cnsdata.shards import sub_png_rows, unfilter_sub
+
+    meta = json.loads(sample["json"])
+    imgs = []
+    for k in ("current.png", "desired.png"):
+        rows = sub_png_rows(sample[k])
+        planes = np.empty((3,) + rows.shape[:2], np.uint8)
+        unfilter_sub(rows, planes.transpose(1, 2, 0))
+        imgs.append(planes)
     return imgs[0], imgs[1], meta
 
 
@@ -161,14 +198,16 @@ def child(spec: dict) -> dict:
 
     torch.set_num_threads(1)
     workers, epochs = spec["workers"], spec["epochs"]
-    n = 0
+    n, first = 0, None  # first: (time, samples) at the first batch of the first epoch
     cpu0 = _cpu_seconds()
     t = time.perf_counter()  # imports above, start-up of workers and first reads below
-    if spec["kind"] == "webdataset":
-        ds = wds.WebDataset(spec["urls"], shardshuffle=False, empty_check=False).map(_wds_decode).batched(BATCH, collation_fn=_wds_collate)
+    if spec["kind"].startswith("webdataset"):
+        decode = _wds_decode_project if spec["kind"] == "webdataset-project" else _wds_decode
+        ds = wds.WebDataset(spec["urls"], shardshuffle=False, empty_check=False).map(decode).batched(BATCH, collation_fn=_wds_collate)
         for _ in range(epochs):
             for batch in DataLoader(ds, batch_size=None, num_workers=workers):
                 n += len(batch["sample_id"])
+                first = first or (time.perf_counter(), n)
     else:
         size = tuple(spec["size"]) if spec.get("size") else None
         cfg = LoaderConfig(tuple(spec["datasets"]), batch_size=BATCH, image_size=size, seed=0)
@@ -176,11 +215,15 @@ def child(spec: dict) -> dict:
         for _ in range(epochs):
             for batch in loader:
                 n += len(batch["sample_id"])
+                first = first or (time.perf_counter(), n)
     wall = time.perf_counter() - t
     mib = 1024.0  # ru_maxrss is in KiB on Linux
     return {
         "samples": n,
         "rate": n / wall,
+        # Past the first batch: throughput without the start-up (workers, first reads).
+        "steady": (n - first[1]) / (t + wall - first[0]),
+        "first_ms": (first[0] - t) * 1e3,
         "cpu_us": (_cpu_seconds() - cpu0) / n * 1e6,
         "main_mib": _peak_rss_kib() / mib,
         "worker_mib": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / mib,
@@ -219,36 +262,45 @@ def main() -> None:
         kb = sum(len(c) + len(d) for rows in shards for _r, c, d in rows) / n / 1e3
         runs = {
             ("cnstrain ShardStream", 0): {"kind": "cnstrain", "datasets": [str(ds)] * a.copies, "workers": 0},
-            ("webdataset (tar)", 1): {"kind": "webdataset", "urls": urls * a.copies, "workers": 1},
+            ("webdataset, OpenCV decode", 1): {"kind": "webdataset", "urls": urls * a.copies, "workers": 1},
+            ("webdataset, project decode", 1): {"kind": "webdataset-project", "urls": urls * a.copies, "workers": 1},
             ("cnstrain ShardStream", 1): {"kind": "cnstrain", "datasets": [str(ds)] * a.copies, "workers": 1},
-            ("webdataset (tar)", 2): {"kind": "webdataset", "urls": urls * a.copies, "workers": 2},
+            ("webdataset, OpenCV decode", 2): {"kind": "webdataset", "urls": urls * a.copies, "workers": 2},
+            ("webdataset, project decode", 2): {"kind": "webdataset-project", "urls": urls * a.copies, "workers": 2},
             ("cnstrain ShardStream", 2): {"kind": "cnstrain", "datasets": [str(ds)] * a.copies, "workers": 2},
         }
         if px == 224:
             runs[("cnstrain, resized to 128", 2)] = {"kind": "cnstrain", "datasets": [str(ds)] * a.copies, "workers": 2, "size": [128, 128]}
         best: dict = {}
-        ceiling, ceiling_cpu = 0.0, float("inf")
+        ceiling, ceiling_cpu, own, own_cpu = 0.0, float("inf"), 0.0, float("inf")
         for _ in range(a.repeats):  # interleaved, so load changes on a shared machine hit all alike
             rate, cpu = decode_ceiling(shards)
             ceiling, ceiling_cpu = max(ceiling, rate), min(ceiling_cpu, cpu)
+            rate, cpu = decode_ceiling(shards, "project")
+            own, own_cpu = max(own, rate), min(own_cpu, cpu)
             for key, spec in runs.items():
                 r = run_child(dict(spec, epochs=a.epochs))
                 if key not in best or r["rate"] > best[key]["rate"]:
                     best[key] = r
         print(
-            f"\n{px} px: {n} samples x {a.copies} per epoch, {kb:.1f} kB of png per pair; decode ceiling "
-            f"{ceiling:.0f} samples/s, {ceiling_cpu:.0f} CPU us/sample (1 thread)"
+            f"\n{px} px: {n} samples x {a.copies} per epoch, {kb:.1f} kB of png per pair; decode ceiling (OpenCV) "
+            f"{ceiling:.0f} samples/s, {ceiling_cpu:.0f} CPU us/sample; with the project's png decoder {own:.0f} "
+            f"samples/s, {own_cpu:.0f} CPU us/sample (1 thread)"
         )
         print(
-            f"  {'loader':<26}{'workers':>8}{'samples/s':>11}{'x ceiling':>11}{'x wds':>8}"
-            f"{'CPU us/s.':>11}{'decode share':>14}{'main MiB':>10}{'worker MiB':>12}"
+            f"  {'loader':<28}{'workers':>8}{'samples/s':>11}{'x ceiling':>11}{'x own ceil.':>12}{'x wds':>8}{'x wds cv':>9}"
+            f"{'CPU us/s.':>11}{'main MiB':>10}{'worker MiB':>12}{'first batch ms':>16}{'steady x ceil.':>16}"
         )
         for (name, workers), r in best.items():
-            wds_rate = best.get(("webdataset (tar)", workers), {}).get("rate")
-            vs = f"{r['rate'] / wds_rate:>8.2f}" if wds_rate and "resized" not in name else f"{'':>8}"
+            cells = []
+            for ref in ("webdataset, project decode", "webdataset, OpenCV decode"):
+                wds_rate = best.get((ref, workers), {}).get("rate")
+                cells.append(r["rate"] / wds_rate if wds_rate and name.startswith("cnstrain ShardStream") else None)
+            vs = "".join(f"{c:>{k}.2f}" if c else " " * k for c, k in zip(cells, (8, 9)))
             print(
-                f"  {name:<26}{workers:>8}{r['rate']:>11.0f}{r['rate'] / ceiling:>11.2f}{vs}"
-                f"{r['cpu_us']:>11.0f}{ceiling_cpu / r['cpu_us']:>14.2f}{r['main_mib']:>10.0f}{r['worker_mib']:>12.0f}"
+                f"  {name:<28}{workers:>8}{r['rate']:>11.0f}{r['rate'] / ceiling:>11.2f}{r['rate'] / own:>12.2f}{vs}"
+                f"{r['cpu_us']:>11.0f}{r['main_mib']:>10.0f}{r['worker_mib']:>12.0f}"
+                f"{r['first_ms']:>16.0f}{r['steady'] / ceiling:>16.2f}"
             )
     ds = root / "ds224"
     print("\npeak memory as the epoch grows (224 px, 2 workers, 1 epoch):")

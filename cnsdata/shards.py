@@ -295,6 +295,11 @@ def decode_image(data: bytes) -> np.ndarray:
     """Encoded png/jpeg bytes -> uint8 RGB [H, W, 3]."""
     import cv2
 
+    rows = sub_png_rows(data)
+    if rows is not None:
+        rgb = np.empty(rows.shape, np.uint8)
+        unfilter_sub(rows, rgb)
+        return rgb
     bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
         raise ValueError("image does not decode")
@@ -317,6 +322,63 @@ def encode_image(rgb: np.ndarray, codec: str, jpeg_quality: int = 95) -> bytes:
 
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_CHUNK = struct.Struct(">I4s")
+_IHDR_RGB8 = (8, 2, 0, 0, 0)  # bit depth, truecolour, deflate, adaptive filtering, no interlace
+
+
+def sub_png_rows(data: bytes) -> np.ndarray | None:
+    """The pixels of a PNG of the kind :func:`encode_png` writes (8-bit RGB, not interlaced,
+    every row SUB-filtered), still filtered: uint8 [H, W, 3], each byte the difference to
+    the one a pixel to its left. None for any other PNG, or for other bytes (a general
+    decoder takes those); ValueError for such a PNG that is damaged (a chunk CRC, the deflate
+    stream or its length).
+
+    Decoding this kind is an inflate (ISA-L) and a running sum along each row
+    (:func:`unfilter_sub`) that can write straight into the loader's RGB planes: about 0.1 ms
+    per 128 px image against 0.24 ms for OpenCV (docs/performance.md)."""
+    from isal import isal_zlib
+
+    if not data.startswith(PNG_SIGNATURE) or len(data) < 33:
+        return None
+    n, tag = _PNG_CHUNK.unpack_from(data, 8)
+    if tag != b"IHDR" or n != 13:
+        return None
+    w, h, *kind = struct.unpack_from(">IIBBBBB", data, 16)
+    if tuple(kind) != _IHDR_RGB8 or w == 0 or h == 0:
+        return None
+    pos, idat, mv = 8, [], memoryview(data)
+    while True:
+        if pos + 12 > len(data):
+            raise ValueError("png ends before its IEND chunk")
+        n, tag = _PNG_CHUNK.unpack_from(data, pos)
+        end = pos + 8 + n
+        if end + 4 > len(data):
+            raise ValueError(f"png chunk {tag!r} runs past the end")
+        if tag in (b"IHDR", b"IDAT", b"IEND"):
+            (crc,) = struct.unpack_from(">I", data, end)
+            if zlib.crc32(mv[pos + 8 : end], zlib.crc32(tag)) != crc:
+                raise ValueError(f"png chunk {tag!r} fails its CRC")
+        if tag == b"IDAT":
+            idat.append(mv[pos + 8 : end])
+        elif tag == b"IEND":
+            break
+        pos = end + 4
+    try:
+        raw = isal_zlib.decompress(b"".join(idat))
+    except Exception as exc:  # isal raises its own error type for a broken stream
+        raise ValueError(f"png image data do not inflate ({exc})") from None
+    if len(raw) != h * (3 * w + 1):
+        raise ValueError(f"png image data hold {len(raw)} bytes, {w} x {h} RGB needs {h * (3 * w + 1)}")
+    rows = np.frombuffer(raw, np.uint8).reshape(h, 3 * w + 1)
+    if not (rows[:, 0] == 1).all():
+        return None  # other row filters: a general decoder
+    return rows[:, 1:].reshape(h, w, 3)
+
+
+def unfilter_sub(rows: np.ndarray, out: np.ndarray) -> None:
+    """Undo the SUB filter into ``out`` (uint8 [H, W, 3], any strides, e.g. a transposed view of
+    [3, H, W] planes): each byte is the sum of its row's bytes up to it, modulo 256."""
+    np.cumsum(rows, axis=1, dtype=np.uint8, out=out)
 
 
 def _png_chunk(tag: bytes, data: bytes) -> bytes:

@@ -1,12 +1,13 @@
 """Streaming loader: each epoch is exactly the dataset, orders differ by epoch and replay by
 seed, ranks and workers partition the samples, mixing follows the weights."""
 
+import cv2
 import numpy as np
 import pytest
 
 from cnsdata.generate import generate
 from cnsdata.recipe import load_data_recipe
-from cnsdata.shards import decode_image, read_shard
+from cnsdata.shards import read_shard
 from cnstrain.data import LoaderConfig, ShardStream, StreamLoader
 from cnstrain.data.order import apportion, slot_blocks
 
@@ -69,8 +70,10 @@ def test_batch_holds_decoded_images_and_labels(dataset):
     assert batch["current"].dtype.is_floating_point is False and tuple(batch["current"].shape) == (4, 3, 64, 64)
     for i, sid in enumerate(batch["sample_id"]):
         s = by_id[sid]
-        np.testing.assert_array_equal(batch["current"][i].numpy(), decode_image(s.current_image).transpose(2, 0, 1))
-        np.testing.assert_array_equal(batch["desired"][i].numpy(), decode_image(s.desired_image).transpose(2, 0, 1))
+        for key, data in (("current", s.current_image), ("desired", s.desired_image)):
+            # against OpenCV's decoder: the loader's png path is the project's own
+            ref = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)[..., ::-1].transpose(2, 0, 1)
+            np.testing.assert_array_equal(batch[key][i].numpy(), ref)
         np.testing.assert_allclose(batch["label"][i].numpy(), s.label, rtol=1e-6)
         np.testing.assert_allclose(batch["K"][i].numpy(), s.K.K, rtol=1e-6)
         assert batch["d_star"][i].item() == pytest.approx(s.d_star, rel=1e-6)

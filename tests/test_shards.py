@@ -146,3 +146,45 @@ def test_png_decodes_to_the_same_pixels_in_two_decoders(shape):
         assert im.mode == "RGB" and im.size == (shape[1], shape[0])
         np.testing.assert_array_equal(np.asarray(im), rgb)
     assert encode_image(rgb, "png") == data
+
+
+def test_fast_png_path_equals_opencv_and_declines_other_images():
+    import cv2
+
+    from cnsdata.shards import decode_image, sub_png_rows, unfilter_sub
+
+    rng = np.random.default_rng(3)
+    rgb = rng.integers(0, 256, (33, 47, 3), dtype=np.uint8)
+    ours = encode_image(rgb, "png")
+    rows = sub_png_rows(ours)
+    assert rows is not None and rows.shape == (33, 47, 3)
+    planes = np.zeros((3, 33, 47), np.uint8)
+    unfilter_sub(rows, planes.transpose(1, 2, 0))  # the loader writes RGB planes this way
+    np.testing.assert_array_equal(planes, rgb.transpose(2, 0, 1))
+    np.testing.assert_array_equal(decode_image(ours), cv2.imdecode(np.frombuffer(ours, np.uint8), cv2.IMREAD_COLOR)[..., ::-1])
+    # Another encoder's SUB-filtered png is this kind too, and decodes the same.
+    bgr = np.ascontiguousarray(rgb[..., ::-1])
+    theirs = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB])[1].tobytes()
+    assert sub_png_rows(theirs) is not None
+    np.testing.assert_array_equal(decode_image(theirs), rgb)
+    # Not this kind: rows with the UP filter, a grey png, a jpeg, other bytes. The general
+    # decoder takes the images and gives the same pixels as before.
+    up = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP])[1].tobytes()
+    grey = cv2.imencode(".png", bgr[..., 0])[1].tobytes()
+    jpeg = encode_image(rgb, "jpeg")
+    for other in (up, grey, jpeg, b"", b"not an image"):
+        assert sub_png_rows(other) is None
+    np.testing.assert_array_equal(decode_image(up), rgb)
+
+
+def test_fast_png_path_refuses_damage():
+    from cnsdata.shards import sub_png_rows
+
+    data = encode_image(np.random.default_rng(4).integers(0, 256, (16, 16, 3), dtype=np.uint8), "png")
+    idat = data.index(b"IDAT")
+    for bad in (
+        data[:idat + 20] + bytes([data[idat + 20] ^ 0x40]) + data[idat + 21:],  # a flipped bit: CRC
+        data[: len(data) - 20],  # truncated
+    ):
+        with pytest.raises(ValueError):
+            sub_png_rows(bad)

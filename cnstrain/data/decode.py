@@ -1,5 +1,9 @@
 """One sample's payloads to model inputs: decode, resize (adjusting K), augment.
 
+PNGs of the kind the generator writes (every row SUB-filtered) are decoded by inflating them
+and summing along the rows straight into the batch's RGB planes (:func:`cnsdata.shards.sub_png_rows`),
+2.5x faster than OpenCV; other PNGs and JPEGs go through ``cv2.imdecode``.
+
 Only what training needs is decoded: the ``/sample`` record (already JSON-parsed by the
 shard reader) and the two ``foxglove.CompressedImage`` payloads; calibration and transform
 messages are skipped (K is in the record).
@@ -13,6 +17,7 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
 from cnsdata.errors import ShardError
 from cnsdata.geometry import Intrinsics
+from cnsdata.shards import sub_png_rows, unfilter_sub
 
 from .augment import AugmentConfig, augment_image
 
@@ -20,7 +25,26 @@ from .augment import AugmentConfig, augment_image
 def decode_bgr(payload: bytes) -> np.ndarray | None:
     """A CompressedImage payload to uint8 BGR [H, W, 3], or None if it does not decode."""
     data = CompressedImage.FromString(payload).data
-    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    return _bgr(data, _sub_rows(data))
+
+
+def _sub_rows(data: bytes) -> np.ndarray | None | bool:
+    """The still-filtered pixels of a PNG of the kind the generator writes (fast path), None
+    for other images, False for such a PNG that is damaged."""
+    try:
+        return sub_png_rows(data)
+    except ValueError:
+        return False
+
+
+def _bgr(data: bytes, rows) -> np.ndarray | None:
+    if rows is False:
+        return None
+    if rows is None:
+        return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    bgr = np.empty(rows.shape, np.uint8)
+    unfilter_sub(rows, bgr[..., ::-1])
+    return bgr
 
 
 def resize(img: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -67,7 +91,12 @@ def decode_sample(
     into the batch) and return K for the output resolution."""
     K = Intrinsics.from_dict(rec["K"])
     for payload, out, role in ((payloads[0], out_current, "current"), (payloads[1], out_desired, "desired")):
-        bgr = decode_bgr(payload)
+        data = CompressedImage.FromString(payload).data
+        rows = _sub_rows(data)
+        if rows is not None and rows is not False and size is None and augment is None and rows.shape[:2] == (K.height, K.width):
+            unfilter_sub(rows, out.transpose(1, 2, 0))  # straight into the RGB planes of the batch
+            continue
+        bgr = _bgr(data, rows)
         if bgr is None:
             raise ShardError(f"sample {rec.get('index')}: the {role} image does not decode", path)
         if bgr.shape[:2] != (K.height, K.width):
