@@ -332,7 +332,8 @@ class StreamLoader:
         return self.stream.batches_left()
 
     def __iter__(self) -> Iterator[dict]:
-        ring = self.last_ring = BufferRing(self.num_workers) if self.num_workers > 0 else None
+        slots = int(self.dataloader_kwargs.get("prefetch_factor") or 2) + 4  # in flight, held, slack
+        ring = self.last_ring = BufferRing(self.num_workers, slots) if self.num_workers > 0 else None
         self.stream.ring_table = None if ring is None else ring.table  # travels to the workers
         dl = DataLoader(
             self.stream, batch_size=None, num_workers=self.num_workers, persistent_workers=False,

@@ -3,7 +3,7 @@
 A worker's batch travels to the main process as a handle to shared memory. Allocating a
 fresh segment per batch (what torch's collate does in workers) makes the worker fault in and
 zero every page again: at 128 px that was about a tenth of a sample's cost, as much as all the
-MCAP reading. Here each worker keeps up to :data:`SLOTS` segments and refills one only when
+MCAP reading. Here each worker keeps a few segments (:data:`SLOTS` by default) and refills one only when
 the main process says it is free.
 
 The main process says so only once every tensor that uses the segment is gone: it holds a
@@ -20,8 +20,9 @@ import torch
 from torch.multiprocessing.reductions import StorageWeakRef
 
 SLOTS = 6
-"""Buffers per worker: the DataLoader's prefetched batches (2 per worker by default), the one
-the training loop holds, and some slack."""
+"""Buffers per worker by default: the DataLoader's prefetched batches (2 per worker by
+default), the one the training loop holds, and some slack (StreamLoader uses
+``prefetch_factor + 4``)."""
 
 FREE, BUSY = 0, 1
 
@@ -36,8 +37,8 @@ def _shared_bytes(n: int) -> torch.Tensor:
 class BufferRing:
     """Main-process side: the slot table shared with the workers and the batches out."""
 
-    def __init__(self, workers: int):
-        self.table = torch.zeros((workers, SLOTS), dtype=torch.uint8).share_memory_()
+    def __init__(self, workers: int, slots: int = SLOTS):
+        self.table = torch.zeros((workers, slots), dtype=torch.uint8).share_memory_()
         self._out: list[tuple[int, int, StorageWeakRef]] = []
         self.slotted = 0  # batches that came in a slot (a fresh segment otherwise)
 
@@ -66,7 +67,7 @@ class WorkerBuffers:
     def take(self, n: int) -> tuple[torch.Tensor, tuple[int, int] | None]:
         """``n`` bytes of shared memory and the slot they belong to (None: a fresh segment,
         every slot being still in use)."""
-        for s in range(SLOTS):
+        for s in range(len(self.row)):
             if int(self.row[s]) == FREE:
                 seg = self.segments.get(s)
                 if seg is None or seg.numel() < n:
