@@ -324,14 +324,16 @@ def encode_image(rgb: np.ndarray, codec: str, jpeg_quality: int = 95) -> bytes:
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_CHUNK = struct.Struct(">I4s")
 _IHDR_RGB8 = (8, 2, 0, 0, 0)  # bit depth, truecolour, deflate, adaptive filtering, no interlace
+_PNG_KNOWN = (b"IHDR", b"PLTE", b"IDAT", b"IEND")  # critical chunks (PLTE: a suggestion in RGB)
 
 
 def sub_png_rows(data: bytes) -> np.ndarray | None:
     """The pixels of a PNG of the kind :func:`encode_png` writes (8-bit RGB, not interlaced,
     every row SUB-filtered), still filtered: uint8 [H, W, 3], each byte the difference to
-    the one a pixel to its left. None for any other PNG, or for other bytes (a general
-    decoder takes those); ValueError for such a PNG that is damaged (a chunk CRC, the deflate
-    stream or its length).
+    the one a pixel to its left. None for any other PNG (other filters or formats, unknown
+    critical chunks, image data of another length than the header says) or other bytes: a
+    general decoder takes those. ValueError for such a PNG that is damaged (a chunk CRC, a
+    truncation, a broken deflate stream).
 
     Decoding this kind is an inflate (ISA-L) and a running sum along each row
     (:func:`unfilter_sub`) that can write straight into the loader's RGB planes: about 0.1 ms
@@ -346,7 +348,7 @@ def sub_png_rows(data: bytes) -> np.ndarray | None:
     w, h, *kind = struct.unpack_from(">IIBBBBB", data, 16)
     if tuple(kind) != _IHDR_RGB8 or w == 0 or h == 0:
         return None
-    pos, idat, mv = 8, [], memoryview(data)
+    pos, idat, mv, last = 8, [], memoryview(data), None
     while True:
         if pos + 12 > len(data):
             raise ValueError("png ends before its IEND chunk")
@@ -354,6 +356,11 @@ def sub_png_rows(data: bytes) -> np.ndarray | None:
         end = pos + 8 + n
         if end + 4 > len(data):
             raise ValueError(f"png chunk {tag!r} runs past the end")
+        critical = tag[:1].isupper()
+        if critical and (tag not in _PNG_KNOWN or (tag == b"IHDR" and pos != 8)):
+            return None  # an unknown critical chunk or a second header: a general decoder decides
+        if tag == b"IDAT" and idat and last != b"IDAT":
+            return None  # image data split by another chunk: not what the spec allows
         if tag in (b"IHDR", b"IDAT", b"IEND"):
             (crc,) = struct.unpack_from(">I", data, end)
             if zlib.crc32(mv[pos + 8 : end], zlib.crc32(tag)) != crc:
@@ -362,13 +369,15 @@ def sub_png_rows(data: bytes) -> np.ndarray | None:
             idat.append(mv[pos + 8 : end])
         elif tag == b"IEND":
             break
-        pos = end + 4
+        last, pos = tag, end + 4
+    need = h * (3 * w + 1)
+    inflate = isal_zlib.decompressobj()
     try:
-        raw = isal_zlib.decompress(b"".join(idat))
+        raw = inflate.decompress(b"".join(idat), need + 1)  # never more than the image needs
     except Exception as exc:  # isal raises its own error type for a broken stream
         raise ValueError(f"png image data do not inflate ({exc})") from None
-    if len(raw) != h * (3 * w + 1):
-        raise ValueError(f"png image data hold {len(raw)} bytes, {w} x {h} RGB needs {h * (3 * w + 1)}")
+    if len(raw) != need or not inflate.eof:
+        return None  # more or less data than the header's size: a general decoder decides
     rows = np.frombuffer(raw, np.uint8).reshape(h, 3 * w + 1)
     if not (rows[:, 0] == 1).all():
         return None  # other row filters: a general decoder
@@ -401,6 +410,8 @@ def encode_png(rgb: np.ndarray) -> bytes:
     if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3:
         raise ValueError(f"encode_png takes uint8 [H, W, 3], got {a.dtype} {a.shape}")
     h, w, _ = a.shape
+    if h == 0 or w == 0:
+        raise ValueError(f"encode_png needs at least one pixel, got {w} x {h}")
     rows = a.reshape(h, w * 3)
     filtered = np.empty((h, w * 3 + 1), np.uint8)
     filtered[:, 0] = 1  # filter type SUB

@@ -102,3 +102,12 @@ def test_dropped_batches_are_right_while_buffers_cycle(dataset):
     assert seen == len(reference)
     # More batches came in slots than there are slots: slots were freed and refilled.
     assert loader.last_ring.slotted == len(reference) // 2 > SLOTS
+
+
+def test_reuse_can_be_turned_off(dataset):
+    cfg = LoaderConfig((str(dataset),), batch_size=4, seed=2)
+    reference = [b["current"].clone() for b in StreamLoader(ShardStream(cfg, None))]
+    loader = StreamLoader(ShardStream(cfg, None), num_workers=1, reuse_buffers=False)
+    got = [b["current"] for b in loader]
+    assert loader.last_ring is None and len(got) == len(reference)
+    assert all(np.array_equal(a.numpy(), b.numpy()) for a, b in zip(got, reference))

@@ -188,3 +188,34 @@ def test_fast_png_path_refuses_damage():
     ):
         with pytest.raises(ValueError):
             sub_png_rows(bad)
+
+
+def test_fast_png_path_leaves_unusual_files_to_opencv():
+    import struct
+    import zlib
+
+    from cnsdata.shards import _png_chunk, sub_png_rows
+
+    rgb = np.random.default_rng(5).integers(0, 256, (6, 5, 3), dtype=np.uint8)
+    data = encode_image(rgb, "png")
+    ihdr_end = 8 + 25
+    iend = data.rindex(b"IEND") - 4
+    # an unknown critical chunk before the image data
+    odd = data[:ihdr_end] + _png_chunk(b"ABCD", b"x") + data[ihdr_end:]
+    assert sub_png_rows(odd) is None
+    # image data split in two chunks by an ancillary one
+    idat_start = ihdr_end
+    n = struct.unpack_from(">I", data, idat_start)[0]
+    body = data[idat_start + 8 : idat_start + 8 + n]
+    split = data[:ihdr_end] + _png_chunk(b"IDAT", body[:5]) + _png_chunk(b"tEXt", b"a\x00b") + _png_chunk(b"IDAT", body[5:]) + data[iend:]
+    assert sub_png_rows(split) is None
+    # the same split without the chunk between: fine, and the same pixels
+    joined = data[:ihdr_end] + _png_chunk(b"IDAT", body[:5]) + _png_chunk(b"IDAT", body[5:]) + data[iend:]
+    rows = sub_png_rows(joined)
+    assert rows is not None and np.array_equal(np.cumsum(rows, axis=1, dtype=np.uint8), rgb)
+    # image data longer than the header says: OpenCV decides (it reads what it needs)
+    filtered = np.concatenate([np.ones((6, 1), np.uint8), np.zeros((6, 15), np.uint8)], axis=1).tobytes()
+    longer = data[:ihdr_end] + _png_chunk(b"IDAT", zlib.compress(filtered + b"\x01" + bytes(15))) + data[iend:]
+    assert sub_png_rows(longer) is None
+    with pytest.raises(ValueError):
+        encode_image(np.zeros((0, 4, 3), np.uint8), "png")

@@ -317,15 +317,22 @@ class StreamLoader:
     consumed when it is handed out, so :meth:`state_dict` taken after processing a batch
     resumes with the next one. A fresh DataLoader (and fresh workers, carrying the new
     epoch's snapshot) is made per epoch; workers are never persistent.
+
+    With workers, each batch's images live in a shared-memory buffer that its worker refills
+    once nothing in this process uses the batch any more (``reuse_buffers``; see
+    :mod:`.ring`). A tensor handed to *another* process shares that memory unseen: clone it
+    first, or pass ``reuse_buffers=False`` (a fresh buffer per batch, slower).
     """
 
-    def __init__(self, stream: ShardStream, num_workers: int = 0, **dataloader_kwargs):
+    def __init__(self, stream: ShardStream, num_workers: int = 0, reuse_buffers: bool = True, **dataloader_kwargs):
         for key in ("batch_size", "persistent_workers", "sampler", "batch_sampler", "shuffle", "collate_fn", "drop_last"):
             if key in dataloader_kwargs:
                 raise ValueError(f"StreamLoader sets {key} itself (the stream batches, orders and resumes)")
         self.stream = stream
         self.num_workers = int(num_workers)
         self.dataloader_kwargs = dataloader_kwargs  # pin_memory, prefetch_factor, timeout, ...
+        self.reuse_buffers = bool(reuse_buffers)  # workers refill released image buffers (.ring)
+        self._pin = bool(dataloader_kwargs.get("pin_memory")) and torch.cuda.is_available()
         self.last_ring: BufferRing | None = None  # the workers' buffer table of the last epoch run
 
     def __len__(self) -> int:
@@ -333,7 +340,8 @@ class StreamLoader:
 
     def __iter__(self) -> Iterator[dict]:
         slots = int(self.dataloader_kwargs.get("prefetch_factor") or 2) + 4  # in flight, held, slack
-        ring = self.last_ring = BufferRing(self.num_workers, slots) if self.num_workers > 0 else None
+        ring = BufferRing(self.num_workers, slots) if self.num_workers > 0 and self.reuse_buffers else None
+        self.last_ring = ring
         self.stream.ring_table = None if ring is None else ring.table  # travels to the workers
         dl = DataLoader(
             self.stream, batch_size=None, num_workers=self.num_workers, persistent_workers=False,
@@ -346,7 +354,7 @@ class StreamLoader:
                     ring.received(batch)
                 self.stream.advance(batch)
                 if batch["sample_id"]:  # a block whose samples were all skipped yields nothing
-                    yield _tensors(batch)
+                    yield _tensors(batch, self._pin)
                 batch = None  # hold no reference while waiting for the next: its slot can be freed
         except UserError as exc:
             raise _one_line(exc) from None
@@ -390,10 +398,12 @@ def _as_sent(batch: dict) -> dict:
     return batch
 
 
-def _tensors(batch: dict) -> dict:
-    """The batch as documented in :class:`ShardStream`: the small numpy arrays as tensors (no copy)."""
+def _tensors(batch: dict, pin: bool = False) -> dict:
+    """The batch as documented in :class:`ShardStream`: the small numpy arrays as tensors (no
+    copy; pinned when the DataLoader pins, which skips numpy arrays)."""
     for key in ARRAY_KEYS:
-        batch[key] = torch.from_numpy(batch[key])
+        t = torch.from_numpy(batch[key])
+        batch[key] = t.pin_memory() if pin else t
     return batch
 
 

@@ -11,7 +11,10 @@ weak reference to the storage of each batch it received (views and slices keep a
 alive), and at each new batch marks the slots of dead storages free in a small shared table.
 A batch kept by the training loop (or a view of it) therefore keeps its slot; when all slots
 are taken the worker allocates a fresh segment for that batch, as before. A buffer is never
-rewritten while anything can still read it, and a worker never waits.
+rewritten while anything in the main process can still read it, and a worker never waits.
+What the main process cannot see is a tensor it sent to a third process (through a
+torch.multiprocessing queue, say): that process maps the same segment, so the tensor must
+be cloned before it is sent, or the loader built with ``reuse_buffers=False``.
 """
 
 from __future__ import annotations
