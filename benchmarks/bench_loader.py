@@ -9,7 +9,7 @@ dominate). Then it prints samples per second of
 
 * ``decode ceiling``: OpenCV decoding the two images of every sample in a tight loop, one
   thread, bytes already in memory (no I/O, no container, no tensors); and the same with the
-  project's png decoder (``cnsdata.shards.sub_png_rows``: inflate and un-filter into RGB
+  project's png decoder (``cnsdata.png.sub_png_rows``: inflate and un-filter into RGB
   planes), which the loader uses for png of the generator's kind;
 * ``webdataset``: the same samples written once to one tar per shard, read by webdataset
   with the same collation, through a DataLoader with W workers, once decoding with OpenCV and
@@ -85,7 +85,7 @@ def decode_ceiling(shards, decoder: str = "opencv", repeats: int = 1) -> tuple[f
     loader does with png of the generator's kind, inflate and un-filter into RGB planes."""
     import cv2
 
-    from cnsdata.shards import sub_png_rows, unfilter_sub
+    from cnsdata.png import sub_png_rows, unfilter_sub
 
     cv2.setNumThreads(1)
     t, c0 = time.perf_counter(), time.process_time()
@@ -140,7 +140,7 @@ def _wds_decode(sample):
 
 def _wds_decode_project(sample):
     """The same with the project's png decoder (the loader's), for a container-only comparison."""
-    from cnsdata.shards import sub_png_rows, unfilter_sub
+    from cnsdata.png import sub_png_rows, unfilter_sub
 
     meta = json.loads(sample["json"])
     imgs = []

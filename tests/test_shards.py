@@ -151,7 +151,8 @@ def test_png_decodes_to_the_same_pixels_in_two_decoders(shape):
 def test_fast_png_path_equals_opencv_and_declines_other_images():
     import cv2
 
-    from cnsdata.shards import decode_image, sub_png_rows, unfilter_sub
+    from cnsdata.png import sub_png_rows, unfilter_sub
+    from cnsdata.shards import decode_image
 
     rng = np.random.default_rng(3)
     rgb = rng.integers(0, 256, (33, 47, 3), dtype=np.uint8)
@@ -178,7 +179,7 @@ def test_fast_png_path_equals_opencv_and_declines_other_images():
 
 
 def test_fast_png_path_refuses_damage():
-    from cnsdata.shards import sub_png_rows
+    from cnsdata.png import sub_png_rows
 
     data = encode_image(np.random.default_rng(4).integers(0, 256, (16, 16, 3), dtype=np.uint8), "png")
     idat = data.index(b"IDAT")
@@ -194,7 +195,7 @@ def test_fast_png_path_leaves_unusual_files_to_opencv():
     import struct
     import zlib
 
-    from cnsdata.shards import _png_chunk, sub_png_rows
+    from cnsdata.png import _png_chunk, sub_png_rows
 
     rgb = np.random.default_rng(5).integers(0, 256, (6, 5, 3), dtype=np.uint8)
     data = encode_image(rgb, "png")

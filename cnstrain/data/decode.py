@@ -1,7 +1,7 @@
 """One sample's payloads to model inputs: decode, resize (adjusting K), augment.
 
 PNGs of the kind the generator writes (every row SUB-filtered) are decoded by inflating them
-and summing along the rows straight into the batch's RGB planes (:func:`cnsdata.shards.sub_png_rows`),
+and summing along the rows straight into the batch's RGB planes (:func:`cnsdata.png.sub_png_rows`),
 2.5x faster than OpenCV; other PNGs and JPEGs go through ``cv2.imdecode``.
 
 Only what training needs is decoded: the ``/sample`` record (already JSON-parsed by the
@@ -17,7 +17,7 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
 from cnsdata.errors import ShardError
 from cnsdata.geometry import Intrinsics
-from cnsdata.shards import sub_png_rows, unfilter_sub
+from cnsdata.png import sub_png_rows, unfilter_sub
 
 from .augment import AugmentConfig, augment_image
 
