@@ -88,7 +88,6 @@ def decode_ceiling(shards, decoder: str = "opencv", repeats: int = 1) -> tuple[f
     from cnsdata.png import sub_png_rows, unfilter_sub
 
     cv2.setNumThreads(1)
-    t, c0 = time.perf_counter(), time.process_time()
     if decoder == "opencv":
         flat = [(np.frombuffer(c, np.uint8), np.frombuffer(d, np.uint8)) for rows in shards for _r, c, d in rows]
         t, c0 = time.perf_counter(), time.process_time()

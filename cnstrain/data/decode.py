@@ -2,7 +2,7 @@
 
 PNGs of the kind the generator writes (every row SUB-filtered) are decoded by inflating them
 and summing along the rows straight into the batch's RGB planes (:func:`cnsdata.png.sub_png_rows`),
-2.5x faster than OpenCV; other PNGs and JPEGs go through ``cv2.imdecode``.
+2.4x faster than OpenCV; other PNGs and JPEGs go through ``cv2.imdecode``.
 
 Only what training needs is decoded: the ``/sample`` record (already JSON-parsed by the
 shard reader) and the two ``foxglove.CompressedImage`` payloads; calibration and transform
@@ -22,29 +22,17 @@ from cnsdata.png import sub_png_rows, unfilter_sub
 from .augment import AugmentConfig, augment_image
 
 
-def decode_bgr(payload: bytes) -> np.ndarray | None:
-    """A CompressedImage payload to uint8 BGR [H, W, 3], or None if it does not decode."""
-    data = CompressedImage.FromString(payload).data
-    return _bgr(data, _sub_rows(data))
-
-
-def _sub_rows(data: bytes) -> np.ndarray | None | bool:
-    """The still-filtered pixels of a PNG of the kind the generator writes (fast path), None
-    for other images, False for such a PNG that is damaged."""
+def _decode(data: bytes) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(rows, bgr) of encoded image bytes: ``rows``, the still-filtered pixels of a png of the
+    generator's kind (:func:`cnsdata.png.sub_png_rows`), or else ``bgr`` from OpenCV; both None
+    when the image does not decode."""
     try:
-        return sub_png_rows(data)
-    except ValueError:
-        return False
-
-
-def _bgr(data: bytes, rows) -> np.ndarray | None:
-    if rows is False:
-        return None
-    if rows is None:
-        return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    bgr = np.empty(rows.shape, np.uint8)
-    unfilter_sub(rows, bgr[..., ::-1])
-    return bgr
+        rows = sub_png_rows(data)
+    except ValueError:  # that kind of png, damaged
+        return None, None
+    if rows is not None:
+        return rows, None
+    return None, cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
 
 
 def resize(img: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -91,19 +79,18 @@ def decode_sample(
     into the batch) and return K for the output resolution."""
     K = Intrinsics.from_dict(rec["K"])
     for payload, out, role in ((payloads[0], out_current, "current"), (payloads[1], out_desired, "desired")):
-        data = CompressedImage.FromString(payload).data
-        rows = _sub_rows(data)
-        if rows is not None and rows is not False and size is None and augment is None and rows.shape[:2] == (K.height, K.width):
-            unfilter_sub(rows, out.transpose(1, 2, 0))  # straight into the RGB planes of the batch
-            continue
-        bgr = _bgr(data, rows)
-        if bgr is None:
+        rows, bgr = _decode(CompressedImage.FromString(payload).data)
+        if rows is None and bgr is None:
             raise ShardError(f"sample {rec.get('index')}: the {role} image does not decode", path)
-        if bgr.shape[:2] != (K.height, K.width):
-            raise ShardError(
-                f"sample {rec.get('index')}: {role} image is {bgr.shape[1]} x {bgr.shape[0]}, its K says {K.width} x {K.height}",
-                path,
-            )
+        h, w = (rows if bgr is None else bgr).shape[:2]
+        if (h, w) != (K.height, K.width):
+            raise ShardError(f"sample {rec.get('index')}: {role} image is {w} x {h}, its K says {K.width} x {K.height}", path)
+        if rows is not None:
+            if size is None and augment is None:
+                unfilter_sub(rows, out.transpose(1, 2, 0))  # straight into the RGB planes of the batch
+                continue
+            bgr = np.empty(rows.shape, np.uint8)
+            unfilter_sub(rows, bgr[..., ::-1])
         if size is not None:
             bgr = resize(bgr, *size)
         if augment is not None:

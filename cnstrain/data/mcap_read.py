@@ -8,8 +8,8 @@ payloads of the samples asked for. When only some samples are asked for (each lo
 asks for its own), chunks that hold none of their messages are skipped undecompressed: the
 message index records that follow each chunk give its messages' log times, and the summary
 section gives the channels, so a worker of a multi-worker loader pays the decompression and
-CRC of its own samples only (the writer ends a chunk after each sample). A sample is the group of consecutive messages sharing a
-``log_time`` (the shard contract), exactly as :func:`cnsdata.shards.iter_raw_groups` groups
+CRC of its own samples only (the writer ends a chunk after each sample). A sample is the
+group of consecutive messages sharing a ``log_time`` (the shard contract), exactly as :func:`cnsdata.shards.iter_raw_groups` groups
 them; tests check both readers agree. Any structural problem is a :class:`ShardError` naming
 the file.
 """
