@@ -23,7 +23,7 @@ COMMANDS = [
     ("validate", "cnsdata.validate", "check a dataset: manifest, shards, images, labels, splits"),
     ("inspect", "cnsdata.inspect", "summarise a dataset and draw its distributions"),
     ("export-usd", "cnsdata.usd", "write a dataset scene as USD (meshes, lights, cameras)"),
-    ("dagger", "cnsdata.dagger", "collect DAgger shards by rolling out a training run's policy"),
+    ("dagger", "cnsdata.dagger", "moved to cnstrain dagger (rolling out a policy needs torch)"),
 ]
 
 

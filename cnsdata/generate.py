@@ -2,9 +2,9 @@
 
 A dataset is ``num_shards`` independent work units. Shard k holds samples
 ``[k S, (k + 1) S)``; consecutive groups of ``samples_per_scene`` samples share a scene. Every
-random draw derives from (recipe seed, purpose, scene or sample index) through numpy's
-SeedSequence, so a shard's bytes depend on the recipe and the code only: not on the number of
-workers, the engine, the order shards finish in, or earlier interrupted runs.
+random draw derives from (recipe seed, purpose, scene or sample index) by the seed scheme of
+:mod:`cnsdata.draw`, so a shard's bytes depend on the recipe and the code only: not on the
+number of workers, the engine, the order shards finish in, or earlier interrupted runs.
 
 Run again on the same directory, the command verifies the finished shards (sha256 against the
 manifest), rebuilds the rest and ends with the dataset an uninterrupted run would have made;
@@ -28,28 +28,13 @@ import numpy as np
 from . import __version__
 from .errors import UserError
 from .fileio import file_sha256
-from .geometry import invert_pose, normalized_label, relative_pose
+from .draw import SCENE_ATTEMPTS, NoVisibleScene, draw_pair, draw_scene, redraw_scenes, rng_for, scene_split
+from .geometry import normalized_label, relative_pose
 from .manifest import SHARD_DIR, Manifest, ShardEntry, add_shard, locked, read_manifest, manifest_path
-from .recipe import SPLITS, DataRecipe, load_data_recipe, recipe_from_dict
+from .recipe import DataRecipe, load_data_recipe, recipe_from_dict
 from .shards import Sample, ShardWriter, depth_stride_view, encode_image
 
-PURPOSES = {"split": 1, "scene": 2, "poses": 3, "focal": 4}
 RENDERER_NAMES = {"tiny": "pybullet-tinyrenderer", "egl": "pybullet-egl"}
-
-
-SCENE_ATTEMPTS = 8
-"""Scenes redrawn (with derived seeds) when one of their pairs finds no visible pose pair."""
-
-
-def rng_for(seed: int, purpose: str, index: int, attempt: int = 0) -> np.random.Generator:
-    """The generator of one draw: a pure function of (seed, purpose, index[, attempt])."""
-    key = (PURPOSES[purpose], int(index)) + ((int(attempt),) if attempt else ())
-    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=key))
-
-
-def scene_scale_of(T_world_des: np.ndarray, center) -> float:
-    """d* of a pair: the depth of the scene centre in the desired camera (metres)."""
-    return float((invert_pose(T_world_des) @ np.append(np.asarray(center, dtype=np.float64), 1.0))[2])
 
 
 def pair_label(recipe: DataRecipe, T_world_des: np.ndarray, T_world_cur: np.ndarray, d_star: float, K) -> np.ndarray:
@@ -59,11 +44,6 @@ def pair_label(recipe: DataRecipe, T_world_des: np.ndarray, T_world_cur: np.ndar
 
 def shard_name(k: int) -> str:
     return f"shard-{k:05d}.mcap"
-
-
-def scene_split(recipe: DataRecipe, scene_index: int) -> str:
-    w = np.asarray(recipe.split_weights, dtype=np.float64)
-    return SPLITS[int(rng_for(recipe.seed, "split", scene_index).choice(3, p=w / w.sum()))]
 
 
 @functools.lru_cache(maxsize=1)
@@ -172,45 +152,40 @@ class ShardBuilder:
     def _scene_samples(self, first: int, count: int, renderer, stats: ShardStats):
         """One scene and its ``count`` samples. A scene in which some pair finds no visible
         pose pair (e.g. a single tiny object) is redrawn from a derived seed."""
-        from .sampling import VisibilityError
-        from .scene import assemble_scene
-
         r = self.recipe
         scene_index = first // r.output.samples_per_scene
-        split = scene_split(r, scene_index)
+        split = scene_split(r.seed, r.split_weights, scene_index)
         scene_id = f"scene-{scene_index:07d}"
-        for attempt in range(SCENE_ATTEMPTS):
-            rng = rng_for(r.seed, "scene", scene_index, attempt)
-            t0 = time.perf_counter()
-            spec = assemble_scene(rng, self.catalog, r.scene, r.scene_scale, split, scene_id)
-            t1 = time.perf_counter()
-            self.renderer.load_scene(spec, {self.catalog.name: self.catalog})
-            stats.assemble_s += t1 - t0
-            stats.load_s += time.perf_counter() - t1
+
+        def attempt(a: int):
+            times: dict = {}
+            spec = draw_scene(rng_for(r.seed, "scene", scene_index, attempt=a), self.catalog, r.scene, r.scene_scale,
+                              split, scene_id, self.renderer, {self.catalog.name: self.catalog}, times)
+            stats.assemble_s += times["assemble"]
+            stats.load_s += times["load"]
             objects = spec.object_poses()  # shared by the scene's samples
-            try:
-                samples = [self._sample(g, spec, split, renderer, stats, attempt, objects) for g in range(first, first + count)]
-            except VisibilityError as exc:
-                stats.rejections["scenes_redrawn"] = stats.rejections.get("scenes_redrawn", 0) + 1
-                last = exc
-                continue
-            stats.scenes += 1
-            return spec, samples
-        raise UserError(f"{scene_id}: no visible pose pairs in {SCENE_ATTEMPTS} scene draws ({last})")
+            return spec, [self._sample(g, spec, split, renderer, stats, a, objects) for g in range(first, first + count)]
+
+        def redrawn(_exc):
+            stats.rejections["scenes_redrawn"] = stats.rejections.get("scenes_redrawn", 0) + 1
+
+        try:
+            spec, samples = redraw_scenes(attempt, redrawn)
+        except NoVisibleScene as exc:
+            raise UserError(f"{scene_id}: no visible pose pairs in {SCENE_ATTEMPTS} scene draws ({exc.last})") from None
+        stats.scenes += 1
+        return spec, samples
 
     def _sample(self, g: int, spec, split: str, renderer, stats: ShardStats, attempt: int, objects: dict) -> Sample:
-        from .sampling import sample_visible_pair
-
         r = self.recipe
         lo, hi = r.camera.focal_scale
         focal = lo if hi == lo else float(rng_for(r.seed, "focal", g).uniform(lo, hi))
         K = r.camera.intrinsics(focal)
-        T_des, T_cur, (des, cur), rejections = sample_visible_pair(
-            renderer, spec, rng_for(r.seed, "poses", g, attempt), r.poses, K, depth=r.output.store_depth
-        )
-        for key, n in rejections.items():
+        pair = draw_pair(renderer, spec, rng_for(r.seed, "poses", g, attempt=attempt), r.poses, K,
+                         depth=r.output.store_depth)
+        for key, n in pair.rejections.items():
             stats.rejections[key] = stats.rejections.get(key, 0) + n
-        d_star = scene_scale_of(T_des, spec.center)
+        T_des, T_cur, des, cur, d_star = pair.T_world_des, pair.T_world_cur, pair.desired, pair.current, pair.d_star
         label = pair_label(r, T_des, T_cur, d_star, K)
         codec = r.output.codec
         return Sample(

@@ -10,8 +10,6 @@ from __future__ import annotations
 import dataclasses
 import time
 
-import numpy as np
-
 from .geometry import Intrinsics, pose_errors
 
 MODES = ("default", "textureless", "illumination")
@@ -33,14 +31,16 @@ def mode_config(mode: str, base=None):
 
 def render_pairs(n_pairs: int, seed: int, size: int, scene_cfg=None, pose_cfg=None, split: str = "train",
                  scene_scale: float = 1.0, engine: str = "tiny", catalog=None, K: Intrinsics | None = None):
-    """Render ``n_pairs`` pairs, one scene each, from generators derived from ``seed``, with
-    the canonical camera at ``size`` px (or with ``K`` when given).
+    """Render ``n_pairs`` pairs, one scene each, with the canonical camera at ``size`` px (or
+    with ``K`` when given). Pair i draws from the purposes ``preview-scene`` and
+    ``preview-poses`` at root ``[seed, i]`` (:mod:`cnsdata.draw`).
 
     Returns a list of dicts with keys scene, T_world_des, T_world_cur, des, cur
-    (RenderOutput), rejections, times (seconds: assemble, sample, render)."""
+    (RenderOutput), rejections, times (seconds: assemble, sample_and_render)."""
+    from .draw import draw_pair, draw_scene, rng_for
     from .render import Renderer
-    from .sampling import PoseConfig, sample_visible_pair
-    from .scene import SceneConfig, assemble_scene
+    from .sampling import PoseConfig
+    from .scene import SceneConfig
 
     scene_cfg = SceneConfig() if scene_cfg is None else scene_cfg
     pose_cfg = PoseConfig() if pose_cfg is None else pose_cfg
@@ -49,15 +49,15 @@ def render_pairs(n_pairs: int, seed: int, size: int, scene_cfg=None, pose_cfg=No
     out = []
     with Renderer(K.width, K.height, engine) as renderer:
         for i in range(n_pairs):
-            scene_rng, pose_rng = (np.random.default_rng(s) for s in np.random.SeedSequence([seed, i]).spawn(2))
-            t0 = time.perf_counter()
-            spec = assemble_scene(scene_rng, catalog, scene_cfg, scene_scale, split, f"preview-{seed}-{i}")
+            times: dict = {}
+            spec = draw_scene(rng_for([seed, i], "preview-scene"), catalog, scene_cfg, scene_scale, split,
+                              f"preview-{seed}-{i}", renderer, times=times)
             t1 = time.perf_counter()
-            renderer.load_scene(spec)
-            T_des, T_cur, (des, cur), rej = sample_visible_pair(renderer, spec, pose_rng, pose_cfg, K)
+            pair = draw_pair(renderer, spec, rng_for([seed, i], "preview-poses"), pose_cfg, K)
             t2 = time.perf_counter()
-            out.append({"scene": spec, "T_world_des": T_des, "T_world_cur": T_cur, "des": des, "cur": cur,
-                        "rejections": rej, "times": {"assemble": t1 - t0, "sample_and_render": t2 - t1}})
+            out.append({"scene": spec, "T_world_des": pair.T_world_des, "T_world_cur": pair.T_world_cur,
+                        "des": pair.desired, "cur": pair.current, "rejections": pair.rejections,
+                        "times": {"assemble": times["assemble"], "sample_and_render": times["load"] + t2 - t1}})
     return out
 
 
@@ -106,7 +106,7 @@ def run(args) -> int:
         except ValueError as exc:  # a config value out of range
             raise UserError(str(exc), args.recipe) from None
         scene_cfg, pose_cfg, scale, engine = recipe.scene, recipe.poses, recipe.scene_scale, recipe.renderer
-        K = recipe.camera.intrinsics() if args.size is None else None
+        K = recipe.camera.intrinsics() if args.size is None else None  # the canonical camera
     size = args.size or 224
     engine = args.engine or engine
     cfg = mode_config(args.mode, scene_cfg)

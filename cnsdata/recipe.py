@@ -11,41 +11,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from .camera import CameraConfig
 from .config import from_dict, optional_key, read_toml, recipe_hash, to_dict
-from .geometry import Intrinsics
 from .sampling import PoseConfig
 from .scene import SceneConfig
 
 SPLITS = ("train", "val", "test")
-
-
-@dataclass(frozen=True)
-class CameraConfig:
-    """The camera that renders both images of a pair."""
-
-    width: int = 128
-    """Image width in pixels."""
-    height: int = 128
-    """Image height in pixels."""
-    focal_scale: tuple[float, float] = (1.0, 1.0)
-    """Focal length as a multiple of the same-field-of-view canonical camera's (f = width),
-    drawn per sample uniformly in this range; (1, 1) is the canonical camera. The principal
-    point is the image centre. Labels are always for the canonical camera."""
-
-    def __post_init__(self):
-        if not (16 <= self.width <= 4096 and 16 <= self.height <= 4096):
-            raise ValueError(f"width and height must be in [16, 4096], got {self.width} x {self.height}")
-        lo, hi = self.focal_scale
-        if not (0.1 <= lo <= hi <= 10.0):
-            raise ValueError(f"focal_scale must satisfy 0.1 <= low <= high <= 10, got {self.focal_scale}")
-
-    def intrinsics(self, focal_scale: float = 1.0) -> Intrinsics:
-        f = self.width * focal_scale
-        return Intrinsics(f, f, self.width / 2.0, self.height / 2.0, self.width, self.height)
-
-    @property
-    def canonical(self) -> bool:
-        return self.focal_scale == (1.0, 1.0)
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ COMMANDS = [
     ("eval", "cnstrain.evaluate", "closed-loop servo benchmark of a policy in simulation"),
     ("val", "cnstrain.val", "a recipe's validation loss for saved weights"),
     ("export", "cnstrain.export", "a trained policy as a small folder: fp16 weights, recipe, card"),
+    ("dagger", "cnstrain.dagger", "collect DAgger shards by rolling out a training run's policy"),
 ]
 
 

@@ -266,14 +266,14 @@ class Streams:
 def prepare_dagger(recipe: TrainRecipe) -> None:
     """Create the DAgger dataset's (empty) manifest, so the loader can list the live source
     before the first shard arrives."""
-    from cnsdata.dagger import _ensure_manifest, load_dagger_recipe
+    from cnsdata.dagger import ensure_manifest, load_dagger_recipe
 
     dg = recipe.dagger
     if not any(Path(s.path).resolve() == Path(dg.out).resolve() and s.live for s in recipe.data.sources):
         raise UserError(f"dagger.out {dg.out!r} must also be a [[data.sources]] entry with live = true")
     data_recipe, settings = load_dagger_recipe(dg.recipe)
     Path(dg.out).mkdir(parents=True, exist_ok=True)
-    _ensure_manifest(Path(dg.out), data_recipe, settings)
+    ensure_manifest(Path(dg.out), data_recipe, settings)
 
 
 def start_collectors(recipe: TrainRecipe, run_dir: Path) -> list:
@@ -283,7 +283,7 @@ def start_collectors(recipe: TrainRecipe, run_dir: Path) -> list:
     import sys
 
     dg = recipe.dagger
-    cmd = [sys.executable, "-m", "cnsdata", "dagger", "--run", str(run_dir), "--out", dg.out, "--recipe", dg.recipe,
+    cmd = [sys.executable, "-m", "cnstrain", "dagger", "--run", str(run_dir), "--out", dg.out, "--recipe", dg.recipe,
            "--workers", str(dg.workers)]
     if dg.episodes:
         cmd += ["--episodes", str(dg.episodes)]

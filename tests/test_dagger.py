@@ -82,7 +82,7 @@ def test_collector_shards_come_from_the_trainers_checkpoints_and_are_consumed(tr
 def test_killing_the_collector_loses_at_most_its_unfinished_shard(trained):
     dg, run = trained["dg"], trained["run"]
     before = {e.name: e.sha256 for e in read_manifest(dg).shards}
-    cmd = [sys.executable, "-m", "cnsdata", "dagger", "--run", str(run), "--out", str(dg), "--recipe", str(trained["recipe"])]
+    cmd = [sys.executable, "-m", "cnstrain", "dagger", "--run", str(run), "--out", str(dg), "--recipe", str(trained["recipe"])]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 90
     while time.time() < deadline and len(read_manifest(dg).shards) < len(before) + 1:
@@ -102,7 +102,8 @@ def test_an_episode_ends_before_a_blank_current_image(trained, tmp_path, monkeyp
     """A camera that sees nothing (against a surface, past the scene) ends the episode: no
     blank image is stored, the episode's steps stay contiguous and validate passes."""
     import cnsdata.sampling as sampling
-    from cnsdata.dagger import collect, load_dagger_recipe
+    from cnsdata.dagger import load_dagger_recipe
+    from cnstrain.dagger import collect
 
     real, seen = sampling.is_blank, []
 

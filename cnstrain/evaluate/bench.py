@@ -5,10 +5,9 @@ episodes: the seed, the number of episodes, the camera, the scene randomisation 
 :class:`~cnsdata.scene.SceneConfig`), the pose protocol (a :class:`~cnsdata.sampling.PoseConfig`),
 the scene scale and the loop (dt, gain, step limit, stop rule, success thresholds).
 
-Building a manifest from a recipe is deterministic: episode i draws its scene from
-``rng(seed, "scene", i)`` and its pose pair from ``rng(seed, "poses", i)`` (numpy SeedSequence,
-as the datasets do) with :func:`~cnsdata.sampling.sample_visible_pair`, so both views see the
-scene. Scenes use meshes of the catalog's **test** split only, so no trained object appears.
+Building a manifest from a recipe is deterministic: episode i draws its scene and a pose pair
+both views see with :mod:`cnsdata.draw` (as the datasets do), from the generators of the
+purposes ``bench-scene`` and ``bench-poses`` at (seed, i) in that module's seed scheme. Scenes use meshes of the catalog's **test** split only, so no trained object appears.
 The manifest (``manifests/benchmarks/NAME.json``) stores each episode's scene spec, desired and
 initial camera poses, K and d*, so an episode is rebuilt exactly without drawing anything, plus
 the recipe, its hash and a format version.
@@ -36,53 +35,26 @@ from typing import Literal
 
 import numpy as np
 
+from cnsdata.camera import BenchCamera
 from cnsdata.config import ConfigError, from_dict, read_toml, recipe_hash, to_dict
+from cnsdata.draw import draw_pair, draw_scene, rng_for
 from cnsdata.errors import UserError
-from cnsdata.geometry import Intrinsics, invert_pose, pose_errors
+from cnsdata.geometry import Intrinsics, pose_errors
 from cnsdata.sampling import PoseConfig
 from cnsdata.scene import SceneConfig, SceneSpec
+from cnsdata.servo import DT, GAIN
 
 MANIFEST_VERSION = 1
 """Format version of benchmark manifests; bumped whenever an episode's meaning changes."""
 MANIFEST_KIND = "cns-benchmark"
-PURPOSES = {"scene": 1, "poses": 2}
-
-
-def rng_for(seed: int, purpose: str, index: int) -> np.random.Generator:
-    """The generator of one draw: a pure function of (seed, purpose, episode index)."""
-    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(PURPOSES[purpose], int(index))))
-
-
-@dataclass(frozen=True)
-class BenchCamera:
-    """The camera of both images (principal point at the image centre)."""
-
-    width: int = 128
-    """Image width in pixels (128 by default; the paper's 512 as an option)."""
-    height: int = 128
-    """Image height in pixels."""
-    focal_scale: float = 1.0
-    """f as a multiple of the same-field-of-view canonical camera's (f = width)."""
-
-    def __post_init__(self):
-        if not (16 <= self.width <= 4096 and 16 <= self.height <= 4096):
-            raise ValueError(f"width and height must be in [16, 4096], got {self.width} x {self.height}")
-        if not (0.1 <= self.focal_scale <= 10.0):
-            raise ValueError(f"focal_scale must be in [0.1, 10], got {self.focal_scale}")
-
-    def intrinsics(self) -> Intrinsics:
-        f = self.width * self.focal_scale
-        return Intrinsics(f, f, self.width / 2.0, self.height / 2.0, self.width, self.height)
-
-
 @dataclass(frozen=True)
 class LoopConfig:
     """The closed loop and what counts as success (the predecessor's protocol by default)."""
 
-    dt: float = 1.0 / 50.0
-    """Integration step in seconds."""
-    gain: float = 2.0
-    """lambda: the loop commands gain * policy velocity."""
+    dt: float = DT
+    """Integration step in seconds (:data:`cnsdata.servo.DT`)."""
+    gain: float = GAIN
+    """lambda: the loop commands gain * policy velocity (:data:`cnsdata.servo.GAIN`)."""
     max_steps: int = 600
     """Policy calls before the episode is stopped."""
     stop_velocity: float = 1e-3
@@ -226,17 +198,11 @@ class Benchmark:
 
 def build_episode(recipe: BenchRecipe, index: int, renderer, catalog) -> Episode:
     """Draw episode ``index`` of ``recipe`` (a pure function of the recipe and the index)."""
-    from cnsdata.sampling import sample_visible_pair
-    from cnsdata.scene import assemble_scene
-
-    spec = assemble_scene(rng_for(recipe.seed, "scene", index), catalog, recipe.scene, recipe.scene_scale,
-                          recipe.split, f"{recipe.name}-{index:04d}")
-    renderer.load_scene(spec, {catalog.name: catalog})
+    spec = draw_scene(rng_for(recipe.seed, "bench-scene", index), catalog, recipe.scene, recipe.scene_scale,
+                      recipe.split, f"{recipe.name}-{index:04d}", renderer, {catalog.name: catalog})
     K = recipe.camera.intrinsics()
-    T_des, T_cur, _, _ = sample_visible_pair(renderer, spec, rng_for(recipe.seed, "poses", index),
-                                             recipe.pose_config(), K)
-    d_star = float((invert_pose(T_des) @ np.append(spec.center, 1.0))[2])
-    return Episode(index, spec, T_des, T_cur, K, d_star)
+    pair = draw_pair(renderer, spec, rng_for(recipe.seed, "bench-poses", index), recipe.pose_config(), K)
+    return Episode(index, spec, pair.T_world_des, pair.T_world_cur, K, pair.d_star)
 
 
 def build_benchmark(recipe: BenchRecipe, progress: bool = False) -> Benchmark:

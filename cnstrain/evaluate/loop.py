@@ -2,7 +2,8 @@
 
 Per step k (k = 0, 1, ...): the current image is rendered at the current pose (with the
 current-image light), the policy returns v (gain 1), the camera moves by
-``integrate_velocity(T, gain * v, dt)``. Stop rules, checked in this order:
+``integrate_velocity(T, gain * v, dt)`` (the stepper :class:`cnsdata.servo.ServoCamera`,
+which DAgger collection drives too). Stop rules, checked in this order:
 
 - ``converged``: the policy's unit-world speed sqrt(|nu / d*|^2 + |omega|^2) stayed below
   ``loop.stop_velocity`` for ``loop.stop_patience`` consecutive steps (the predecessor also stops
@@ -33,9 +34,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cnsdata.geometry import integrate_velocity, pbvs_velocity, pose_errors, relative_pose
+from cnsdata.geometry import pbvs_velocity, pose_errors, relative_pose
 from cnsdata.policy import Observation
 from cnsdata.sampling import center_in_view
+from cnsdata.servo import ServoCamera
 
 from .bench import Episode, LoopConfig
 
@@ -138,13 +140,14 @@ def is_success(te_m: float, re_deg: float, d_star: float, loop: LoopConfig) -> b
 def run_episode(policy, episode: Episode, renderer, loop: LoopConfig, catalogs: dict | None = None) -> EpisodeResult:
     """Run one episode with ``policy`` (reset first) and ``renderer`` (any size equal to K's)."""
     spec, K, d_star = episode.spec, episode.K, episode.d_star
-    T_des, T = episode.T_world_des, episode.T_world_cur.copy()
+    T_des = episode.T_world_des
     renderer.load_scene(spec, catalogs)
     uses_images = getattr(policy, "uses_images", True)
     needs_depth = bool(getattr(policy, "needs_depth", False))
     des = renderer.render(T_des, K, spec.light_for("desired"), depth=True)
-    light_cur = spec.light_for("current")
-    cur = renderer.render(T, K, light_cur, depth=needs_depth)
+    camera = ServoCamera(renderer, spec, K, episode.T_world_cur, loop.gain, loop.dt)
+    T = camera.T
+    cur = camera.view(depth=needs_depth)
     obs = BenchObservation(cur.rgb, des.rgb, K, d_star, T.copy(), T_des.copy(), desired_depth=des.depth,
                            current_depth=cur.depth)
     policy.reset(obs)
@@ -156,7 +159,7 @@ def run_episode(policy, episode: Episode, renderer, loop: LoopConfig, catalogs: 
     act_s, calm, failed, lost, unseen, reason = 0.0, 0, 0, 0, 0, "max_steps"
     for step in range(loop.max_steps):
         if step > 0 and uses_images:
-            cur = renderer.render(T, K, light_cur, depth=needs_depth)
+            cur = camera.view(depth=needs_depth)
             obs.current_rgb, obs.current_depth = cur.rgb, cur.depth
         obs.T_world_cur = T.copy()
         t0 = time.perf_counter()
@@ -182,7 +185,7 @@ def run_episode(policy, episode: Episode, renderer, loop: LoopConfig, catalogs: 
             positions.append(T[:3, 3].copy())
             errors.append(errors[-1])
             break
-        T = integrate_velocity(T, loop.gain * v, loop.dt)
+        T = camera.move(v)
         positions.append(T[:3, 3].copy())
         te, re = pose_errors(T_des, T)
         errors.append((te * 1e3, re))

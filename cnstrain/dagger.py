@@ -1,0 +1,147 @@
+"""``cnstrain dagger --run RUN --out DIR``: DAgger shards from rolling out a training run's policy.
+
+The policy half of DAgger (the torch-free half, settings, episode draws, expert labels, shards
+and manifest, is :mod:`cnsdata.dagger`). Each collector worker w runs episodes n = 0, 1, 2, ...
+(drawn by :meth:`cnsdata.dagger.DaggerWorld.start`). At every step the current image is
+rendered and becomes a sample (both images, K, d*, poses, the expert's normalised label and
+the episode fields); then the camera moves (:class:`cnsdata.servo.ServoCamera`, the
+benchmark's stepper, with ``[dagger]`` gain and dt) by the mix
+``beta * v_expert + (1 - beta) * v_policy``, except that the expert takes over on abnormal
+poses. Episodes end on convergence, on a blank current image (the camera sees nothing), on a
+non-finite pose, or at the step limit.
+
+``beta`` follows a schedule in the training step of the checkpoint in use (recorded per
+sample). Before each shard the worker loads the run's latest complete checkpoint if a newer
+one appeared. ``cnstrain fit`` with ``[dagger] enabled`` starts this command beside the
+trainer.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cnsdata import sampling
+from cnsdata.dagger import DaggerSettings, DaggerWorld, collect_shards, configure_parser, load_dagger_recipe
+from cnsdata.errors import UserError
+from cnsdata.recipe import DataRecipe
+from cnsdata.servo import ServoCamera
+
+__all__ = ["PolicyRollouts", "collect", "configure_parser", "run"]
+
+
+class PolicyRollouts:
+    """One worker's policy half: the run's latest checkpoint acting in a :class:`DaggerWorld`
+    (a :class:`cnsdata.dagger.Rollouts`)."""
+
+    def __init__(self, run_dir: Path, recipe: DataRecipe, settings: DaggerSettings, worker: int):
+        self.run_dir, self.settings = Path(run_dir), settings
+        self.world = DaggerWorld(recipe, settings, worker)
+        self.renderer_name = self.world.renderer.name
+        self.policy = None
+        self.checkpoint_step = -1
+
+    def close(self):
+        self.world.close()
+
+    def refresh_policy(self, wait_s: float = 600.0) -> None:
+        """Load the latest complete checkpoint if it is newer than the one in use (waits for
+        the first one)."""
+        from .checkpoint import latest_checkpoint, step_of
+        from .policy import NeuralPolicy
+
+        deadline = time.time() + wait_s
+        while True:
+            ckpt = latest_checkpoint(self.run_dir)
+            if ckpt is not None:
+                break
+            if self.policy is not None:
+                return
+            if time.time() > deadline:
+                raise UserError("no complete checkpoint appeared", self.run_dir)
+            time.sleep(0.5)
+        step = step_of(ckpt)
+        if step > self.checkpoint_step:
+            if self.policy is None:
+                import torch
+
+                # One intra-op thread: the collector shares the machine with the trainer, and
+                # two thread pools spinning on the same cores slow both down severalfold.
+                torch.set_num_threads(1)
+            try:
+                self.policy = NeuralPolicy.from_checkpoint(ckpt)
+            except UserError:
+                if self.policy is None:
+                    raise
+                return  # pruned while loading: keep the current one
+            self.checkpoint_step = step
+
+    def episode(self, n: int, first_index: int, writer) -> int:
+        """Run episode n; add its samples to ``writer``; returns the number of samples."""
+        w, st = self.world, self.settings
+        start = w.start(n)
+        if start is None:
+            return 0
+        writer.add_scene(start.spec.scene_id, start.spec.to_dict())
+        store_depth = w.recipe.output.store_depth
+        camera = ServoCamera(w.renderer, start.spec, start.K, start.T_world_cur, st.gain, st.dt)
+        beta = st.beta(self.checkpoint_step)
+        count = 0
+        for step in range(st.max_steps):
+            T_cur = camera.T
+            cur = camera.view(depth=store_depth)
+            if sampling.is_blank(cur.rgb):
+                break  # the camera sees nothing (against a surface, or past the scene): no sample, episode over
+            expert = w.relabel(start, T_cur, cur.rgb)
+            if expert.abnormal:
+                v, expert_acted = expert.v_expert, True
+            else:
+                v_policy = self.policy.act(expert.observation)
+                v, expert_acted = beta * expert.v_expert + (1.0 - beta) * v_policy, beta >= 1.0
+            fields = {"episode": start.eid, "step": step, "beta": beta, "expert_acted": bool(expert_acted),
+                      "checkpoint_step": int(self.checkpoint_step), "worker": w.worker}
+            writer.add(w.sample(start, first_index + count, T_cur, cur, expert.label, fields))
+            count += 1
+            if w.converged(start, T_cur):
+                break
+            if not np.all(np.isfinite(camera.move(v))):
+                break
+        return count
+
+
+def collect(run_dir, out_dir, recipe: DataRecipe, settings: DaggerSettings, worker: int = 0, episodes: int = 0,
+            stop_after_s: float = 0.0, quiet: bool = False) -> int:
+    """Worker ``worker``'s loop (:func:`cnsdata.dagger.collect_shards` with this run's
+    policy): episodes until ``episodes`` (0: no limit) or ``stop_after_s``. Resumes after the
+    shards it already wrote. Returns the samples written."""
+    rollouts = PolicyRollouts(Path(run_dir), recipe, settings, worker)
+    log = None if quiet else (lambda line: print(f"cnstrain dagger: {line}", flush=True))
+    try:
+        return collect_shards(out_dir, recipe, settings, worker, rollouts, episodes, stop_after_s, log)
+    finally:
+        rollouts.close()
+
+
+def _collect_star(a):
+    return collect(*a)
+
+
+def run(args) -> int:
+    recipe, settings = load_dagger_recipe(args.recipe)
+    if args.workers < 1:
+        raise UserError("--workers must be at least 1")
+    if not Path(args.run).is_dir():
+        raise UserError("no such run directory", args.run)
+    jobs = [(args.run, args.out, recipe, settings, w, args.episodes, args.seconds) for w in range(args.workers)]
+    if args.workers == 1:
+        total = collect(*jobs[0])
+    else:
+        from cnsdata._pybullet import quiet_worker
+
+        with mp.get_context("spawn").Pool(args.workers, initializer=quiet_worker) as pool:
+            total = sum(pool.map(_collect_star, jobs))
+    print(f"cnstrain dagger: {total} samples written to {args.out}")
+    return 0
