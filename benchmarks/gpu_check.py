@@ -81,6 +81,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from cnsdata.fileio import atomic_write_text  # noqa: E402  (torch-free, imports nothing heavy)
+
 SECTIONS = ("env", "egl", "render", "train", "inference", "fit", "ddp", "datagen", "estimate")
 HARD_CAP_S = 420.0
 SOFTWARE_GL = re.compile(r"llvmpipe|softpipe|swrast|software|swiftshader|lavapipe", re.I)
@@ -592,10 +594,7 @@ def child_main(name: str, args: dict, out: str) -> int:
     result: dict = {}
 
     def save():
-        tmp = out + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(result, f)
-        os.replace(tmp, out)
+        atomic_write_text(out, json.dumps(result))
 
     try:
         CHILDREN[name](args, result, save)
@@ -689,9 +688,7 @@ class Runner:
         with self.lock:
             self.finish_report()
             data = json.dumps(self.report, indent=1, sort_keys=False, default=str)
-            tmp = self.out / "gpu_check.json.tmp"
-            tmp.write_text(data)
-            os.replace(tmp, self.out / "gpu_check.json")
+            atomic_write_text(self.out / "gpu_check.json", data)
             try:
                 md = render_markdown(self.report)
             except Exception as e:  # the JSON is what counts

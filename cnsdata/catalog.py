@@ -224,7 +224,7 @@ def box_uv_obj(src: str, sha: str, center: tuple, radius: float, cache: str) -> 
     lines += [f"v {x:.7g} {y:.7g} {z:.7g}" for x, y, z in tri.reshape(-1, 3)]
     lines += [f"vt {u:.6f} {v:.6f}" for u, v in uv.reshape(-1, 2)]
     lines += [f"f {3 * i + 1}/{3 * i + 1} {3 * i + 2}/{3 * i + 2} {3 * i + 3}/{3 * i + 3}" for i in range(len(tri))]
-    atomic_write_bytes(out, ("\n".join(lines) + "\n").encode())
+    atomic_write_bytes(out, ("\n".join(lines) + "\n").encode(), durable=False)  # a cache entry
     return str(out)
 
 
@@ -279,7 +279,7 @@ def hull_points(path: str, max_points: int = 256) -> np.ndarray:
         buf = io.BytesIO()
         np.save(buf, pts, allow_pickle=False)
         try:
-            atomic_write_bytes(cached, buf.getvalue())
+            atomic_write_bytes(cached, buf.getvalue(), durable=False)
         except OSError:  # a read-only cache only costs speed
             pass
     pts.setflags(write=False)

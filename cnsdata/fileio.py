@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import tempfile
 from pathlib import Path
+from typing import Iterator
 
 
 def file_sha256(path: str | Path) -> str:
@@ -26,28 +28,59 @@ def file_cache_key(path: str | Path, *extra) -> str:
 
 
 def fsync_dir(path: str | Path) -> None:
-    """fsync a directory, so a rename inside it is durable (best effort)."""
+    """fsync a directory, so a rename inside it is durable (best effort: a folder that cannot
+    be opened or synced, as on some network file systems, is left as it is)."""
     try:
-        fd = os.open(path, os.O_RDONLY)
+        fsync_file(Path(path))
     except OSError:
-        return
+        pass
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | Path, durable: bool = True, suffix: str = ".tmp") -> Iterator[Path]:
+    """Write ``path`` all at once or not at all: yields a temporary file in the same folder
+    (hidden, named ``.NAME.XXXX`` + ``suffix``) for the caller to fill; when the block ends
+    normally the file is made world-readable and renamed over ``path``, and when it raises,
+    the temporary file is deleted and ``path`` keeps whatever it held before.
+
+    ``durable`` (the default) fsyncs the file before the rename and the folder after it, so a
+    crash or power loss leaves the old content or the new, never a truncated file. Pass
+    ``durable=False`` only for what can be made again (a cache entry): it skips both fsyncs.
+    ``suffix`` ends the temporary name, for writers that choose the format by extension."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        yield tmp
+        if durable:
+            fsync_file(tmp)
+        os.chmod(tmp, 0o644)  # mkstemp makes the file private; caches and manifests are not
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    if durable:
+        fsync_dir(path.parent)
+
+
+def fsync_file(path: str | Path) -> None:
+    """fsync the file (or folder) at ``path``: its content is on disk when this returns."""
+    fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
     finally:
         os.close(fd)
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o644)  # mkstemp makes the file private; caches and manifests are not
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+def atomic_write_bytes(path: str | Path, data: bytes, durable: bool = True) -> Path:
+    """Replace ``path`` by ``data`` through :func:`atomic_output` (same contract)."""
+    with atomic_output(path, durable) as tmp:
+        tmp.write_bytes(data)
+    return Path(path)
+
+
+def atomic_write_text(path: str | Path, text: str, durable: bool = True) -> Path:
+    """Replace ``path`` by ``text`` (UTF-8) through :func:`atomic_output` (same contract)."""
+    return atomic_write_bytes(path, text.encode("utf-8"), durable)

@@ -13,12 +13,11 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import json
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from .errors import UserError
-from .fileio import fsync_dir
+from .fileio import atomic_write_text
 
 FORMAT = "cnsv2-dataset"
 FORMAT_VERSION = 1
@@ -103,14 +102,7 @@ def read_manifest(dataset_dir: str | Path) -> Manifest:
 
 def write_manifest(dataset_dir: str | Path, manifest: Manifest) -> None:
     """Atomically replace ``dataset.json``."""
-    path = manifest_path(dataset_dir)
-    tmp = path.with_name(f".{MANIFEST}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        f.write(manifest.to_json())
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    fsync_dir(path.parent)
+    atomic_write_text(manifest_path(dataset_dir), manifest.to_json())
 
 
 @contextlib.contextmanager

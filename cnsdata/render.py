@@ -139,7 +139,7 @@ def ground_obj(half: float, repeat: float) -> str:
     path = cache_dir() / "meshes" / name
     if not path.is_file():
         try:
-            atomic_write_bytes(path, data)
+            atomic_write_bytes(path, data, durable=False)  # a cache entry
         except OSError:  # a read-only cache
             if not _FALLBACK_DIR:
                 import tempfile
@@ -147,7 +147,7 @@ def ground_obj(half: float, repeat: float) -> str:
                 _FALLBACK_DIR.append(tempfile.mkdtemp(prefix="cnsdata-ground-"))
             path = Path(_FALLBACK_DIR[0]) / name
             if not path.is_file():
-                atomic_write_bytes(path, data)
+                atomic_write_bytes(path, data, durable=False)  # a cache entry
     return os.path.abspath(path)
 
 

@@ -316,7 +316,7 @@ def texture_path(spec: TextureSpec, max_side: int | None = None) -> str:
 
         # The project's png: pybullet (stb_image) loads it in 1.2 ms against 1.5 ms for
         # OpenCV's default encoding, and it is 30 % smaller; the pixels are the same.
-        atomic_write_bytes(path, encode_png(make_texture(spec)))
+        atomic_write_bytes(path, encode_png(make_texture(spec)), durable=False)  # a cache entry
     return str(path)
 
 
@@ -342,7 +342,7 @@ def _fitted_for(path: str, key: str, max_side: int) -> str:
     ok, buf = cv2.imencode(".png", small)
     if not ok:  # pragma: no cover - OpenCV encodes what it decoded
         return path
-    atomic_write_bytes(out, buf.tobytes())
+    atomic_write_bytes(out, buf.tobytes(), durable=False)  # a cache entry
     return str(out)
 
 

@@ -29,7 +29,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,7 +43,7 @@ from .manifest import SHARD_DIR, read_manifest
 from .render import FAR_PER_SCALE, NEAR_PER_SCALE
 from .scene import LightSpec, ObjectSpec, SceneSpec
 from .shards import iter_raw_groups, read_shard_info
-from .fileio import atomic_write_bytes
+from .fileio import atomic_output, atomic_write_bytes
 from .textures import texture_path
 
 USD_SUFFIXES = (".usda", ".usd", ".usdc")
@@ -436,14 +435,9 @@ def export_scene(spec: SceneSpec, catalogs: dict | None, cameras: dict[str, tupl
     stage.GetRootLayer().customLayerData = {"cnsdata": layer_data}
 
     textures.write()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.{os.getpid()}.tmp{out.suffix}")
-    try:
+    with atomic_output(out, suffix=f".tmp{out.suffix}") as tmp:  # USD picks the format by extension
         if not stage.GetRootLayer().Export(str(tmp)):
             raise UserError("USD could not write the file", out)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
     return out
 
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import torch
 
 from cnsdata.errors import UserError
+from cnsdata.fileio import fsync_dir, fsync_file
 
 MARKER = "COMPLETE"
 PREFIX = "step-"
@@ -64,14 +65,10 @@ def model_file(path: str | Path) -> Path:
 
 
 def _fsync_tree(path: Path) -> None:
+    """fsync every file of the folder ``path`` and the folder itself."""
     for p in path.iterdir():
-        with open(p, "rb") as f:
-            os.fsync(f.fileno())
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+        fsync_file(p)
+    fsync_file(path)
 
 
 def rng_state() -> dict:
@@ -108,7 +105,8 @@ def save_checkpoint(run_dir: str | Path, step: int, model, optimizer, scaler, tr
     _fsync_tree(tmp)
     if final.exists():  # an earlier, superseded write of the same step
         shutil.rmtree(final)
-    os.replace(tmp, final)
+    os.replace(tmp, final)  # a folder: written whole above, renamed into place here
+    fsync_dir(d)
     return final
 
 

@@ -28,6 +28,7 @@ import torch
 
 from cnsdata.config import from_dict
 from cnsdata.errors import UserError
+from cnsdata.fileio import atomic_write_text
 
 from .checkpoint import latest_checkpoint, load_checkpoint, prune, save_checkpoint
 from .losses import match_accuracy, matching_loss, servo_loss
@@ -113,9 +114,7 @@ class RunLog:
             return
         if self.path.exists():
             kept = [ln for ln in self.path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= start_step]
-            tmp = self.path.with_suffix(".jsonl.tmp")
-            tmp.write_text("".join(ln + "\n" for ln in kept))
-            os.replace(tmp, self.path)
+            atomic_write_text(self.path, "".join(ln + "\n" for ln in kept))
         try:
             from torch.utils.tensorboard import SummaryWriter
 
@@ -320,9 +319,7 @@ def _check_recipe(run_dir: Path, recipe: TrainRecipe, main: bool) -> None:
             raise UserError(f"was started with a different recipe; differing keys: {', '.join(diff)}", run_dir)
     elif main:
         run_dir.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(recipe.to_dict(), indent=1, sort_keys=True))
-        os.replace(tmp, path)
+        atomic_write_text(path, json.dumps(recipe.to_dict(), indent=1, sort_keys=True))
 
 
 def _to(batch: dict, device: torch.device) -> dict:

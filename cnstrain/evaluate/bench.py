@@ -260,14 +260,9 @@ def manifest_text(bench: Benchmark) -> str:
 
 
 def write_manifest(bench: Benchmark, path: str | Path) -> Path:
-    import os
+    from cnsdata.fileio import atomic_write_text
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(manifest_text(bench))
-    os.replace(tmp, path)
-    return path
+    return atomic_write_text(path, manifest_text(bench))
 
 
 def read_manifest(path: str | Path) -> Benchmark:

@@ -10,12 +10,12 @@ the original checkpoint.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import torch
 
 from cnsdata.errors import UserError
+from cnsdata.fileio import atomic_output
 
 from .config import ModelConfig
 from .network import CNSNet
@@ -33,9 +33,8 @@ def save_model(model: CNSNet, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     meta = {CONFIG_KEY: json.dumps(model.config.to_dict(), sort_keys=True), FORMAT_KEY: FORMAT}
-    tmp = path.with_name(path.name + ".partial")
-    save_file(state, str(tmp), metadata=meta)
-    os.replace(tmp, path)
+    with atomic_output(path) as tmp:
+        save_file(state, str(tmp), metadata=meta)
     return path
 
 
