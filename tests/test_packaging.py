@@ -37,3 +37,27 @@ def test_help_lists_the_sub_commands():
         assert r.returncode == 0
         for n in names:
             assert n in r.stdout, (prog, n)
+
+
+
+def _imported_modules(path: Path) -> set[str]:
+    """The modules a file imports (relative ones as written, e.g. ".loader"), at any depth."""
+    import ast
+
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom):
+            names.add("." * node.level + (node.module or ""))
+        elif isinstance(node, ast.Import):
+            names.update(a.name for a in node.names)
+    return names
+
+
+def test_loader_modules_import_in_one_direction():
+    """loader.py (the stream) uses reader.py (a worker's reading), which imports nothing of
+    the loader and reads no private name of the stream: the stream hands it a StreamView."""
+    data = ROOT / "cnstrain" / "data"
+    assert ".reader" in _imported_modules(data / "loader.py")
+    reader = _imported_modules(data / "reader.py")
+    assert not {".loader", "cnstrain.data.loader"} & reader
+    assert "._corrupt_seen" not in (data / "reader.py").read_text()

@@ -6,6 +6,6 @@ docs/loader.md.
 """
 
 from .augment import AugmentConfig
-from .loader import LoaderConfig, ShardStream, StreamLoader, train_val_loaders
+from .loader import LoaderConfig, ShardStream, StreamLoader
 
-__all__ = ["AugmentConfig", "LoaderConfig", "ShardStream", "StreamLoader", "train_val_loaders"]
+__all__ = ["AugmentConfig", "LoaderConfig", "ShardStream", "StreamLoader"]

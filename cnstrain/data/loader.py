@@ -34,7 +34,7 @@ from cnsdata.errors import UserError
 
 from .augment import AugmentConfig
 from .order import EpochPlan, apportion, epoch_end, num_blocks, rank_length, slot_blocks
-from .reader import SlotReader
+from .reader import SlotReader, StreamView
 from .ring import BufferRing
 from .snapshot import Snapshot, take_snapshot
 
@@ -166,6 +166,7 @@ class ShardStream(IterableDataset):
         self.position = 0  # local: samples of this rank consumed in the current epoch
         self.stats = {"corrupt_shards": 0, "skipped_samples": 0, "bad_samples": 0}
         self._corrupt_seen: set[str] = set()
+        self.ring_table = None  # the workers' shared buffers, set by StreamLoader while it runs
         self._set_snapshot(self._take())
 
     # ------------------------------------------------------------------- epoch bookkeeping
@@ -315,7 +316,9 @@ class ShardStream(IterableDataset):
         info = get_worker_info()
         worker, workers = (0, 1) if info is None else (info.id, info.num_workers)
         epoch, start, end = self.epoch, self.position, self._end()
-        reader = SlotReader(self, self.plan(), epoch, (start, end, self.config.batch_size, worker, workers))
+        view = StreamView(self.config, self.snapshot, self.rank, self.world_size, frozenset(self._corrupt_seen),
+                          self.ring_table)
+        reader = SlotReader(view, self.plan(), epoch, (start, end, self.config.batch_size, worker, workers))
         for begin, stop in slot_blocks(start, end, self.config.batch_size, worker, workers):
             yield reader.batch(begin, stop)
 
@@ -429,12 +432,3 @@ def _one_line(exc: UserError) -> UserError:
     lines = [ln for ln in text.splitlines() if ln.startswith(prefix)]
     return type(exc)(lines[-1][len(prefix):] if lines else text.splitlines()[-1])
 
-
-def train_val_loaders(
-    config: LoaderConfig, num_workers: int = 0, rank: int | None = None, world_size: int | None = None
-) -> tuple[StreamLoader, StreamLoader]:
-    """The training stream (split "train", shuffled, augmented as configured) and the
-    validation stream (split "val", file order, no augmentation)."""
-    train = StreamLoader(ShardStream(config, "train", rank, world_size), num_workers)
-    val = StreamLoader(ShardStream(config.for_validation(), "val", rank, world_size), num_workers)
-    return train, val

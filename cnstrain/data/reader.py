@@ -7,7 +7,8 @@ their batch is built) and batches (decode, resize, augment, collate).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -23,9 +24,7 @@ from .decode import decode_sample
 from .mcap_read import read_pairs
 from .order import EpochPlan, local_to_global, slot_positions
 from .ring import WorkerBuffers
-
-if TYPE_CHECKING:
-    from .loader import ShardStream
+from .snapshot import Snapshot
 
 
 def sample_matches(rec: dict, depth_cur: bytes, depth_des: bytes, K, grid: tuple[int, int]) -> np.ndarray:
@@ -37,6 +36,22 @@ def sample_matches(rec: dict, depth_cur: bytes, depth_des: bytes, K, grid: tuple
     return xy
 
 
+@dataclass(frozen=True)
+class StreamView:
+    """What a worker's :class:`SlotReader` needs of its stream, handed to it by the stream
+    (the reader never sees the stream itself): the loader settings (a ``LoaderConfig``: its
+    image size, augmentation, seed, matches, CRC and skip settings), the epoch's shards, this
+    rank's place, the shards already reported corrupt (so each is reported once), and the
+    workers' shared buffer table (None: no workers, or no buffer reuse)."""
+
+    config: Any
+    snapshot: Snapshot
+    rank: int
+    world_size: int
+    corrupt_seen: frozenset[str]
+    ring_table: Any = None
+
+
 class SlotReader:
     """Reads the samples of one worker's blocks, a window of shards at a time.
 
@@ -45,17 +60,17 @@ class SlotReader:
     or two of compressed payloads, whatever the dataset's size.
     """
 
-    def __init__(self, stream: ShardStream, plan: EpochPlan, epoch: int, slot: tuple[int, int, int, int, int]):
+    def __init__(self, stream: StreamView, plan: EpochPlan, epoch: int, slot: tuple[int, int, int, int, int]):
         self.s, self.plan, self.epoch = stream, plan, epoch
         self.cfg = stream.config
         self.slot = slot  # (start, end, batch size, worker, workers): which positions are ours
         self.loaded: dict[int, dict[int, tuple | None]] = {}  # window -> global position -> payloads
         self.new_corrupt: list[tuple[str, str]] = []
         self.new_bad: list[str] = []
-        self.seen = set(stream._corrupt_seen)  # a copy: the main process counts via advance()
+        self.seen = set(stream.corrupt_seen)  # a copy: the main process counts via advance()
         self.size = self.cfg.image_size
         info = get_worker_info()
-        table = getattr(stream, "ring_table", None)  # set by StreamLoader for its workers
+        table = stream.ring_table
         self.buffers = None if info is None or table is None else WorkerBuffers(table[info.id], info.id)
 
     def _load(self, w: int) -> None:
