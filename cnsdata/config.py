@@ -16,7 +16,7 @@ import sys
 import types
 import typing
 from pathlib import Path
-from typing import Any, Literal, Union, get_args, get_origin
+from typing import Any, Iterable, Literal, Union, get_args, get_origin
 
 from .errors import ConfigError, UserError
 
@@ -168,12 +168,30 @@ def parse_override(text: str) -> tuple[list[str], Any]:
 
 
 def apply_override(data: dict, path: list[str], value: Any) -> None:
+    """Set ``data[path[0]][path[1]]... = value`` in place, making missing tables."""
     node = data
     for part in path[:-1]:
         node = node.setdefault(part, {})
         if not isinstance(node, dict):
             raise UserError(f"override {'.'.join(path)}: '{part}' is not a table")
     node[path[-1]] = value
+
+
+SET_HELP = "override a recipe value: KEY.PATH=VALUE, the value read as TOML (a string if it is not); repeatable"
+
+
+def add_set_argument(parser) -> None:
+    """The override flag of every command that reads a recipe: ``--set KEY.PATH=VALUE``,
+    repeatable, in ``args.set`` as the list of strings :func:`apply_overrides` takes."""
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=SET_HELP)
+
+
+def apply_overrides(data: dict, overrides: Iterable[str]) -> dict:
+    """Apply ``key.path=value`` overrides (as ``--set`` gives them) to the recipe table
+    ``data`` in order, in place; returns ``data``. A malformed one is a :class:`UserError`."""
+    for text in overrides:
+        apply_override(data, *parse_override(text))
+    return data
 
 
 def deep_merge(base: dict, top: dict) -> dict:

@@ -27,10 +27,11 @@ import multiprocessing as mp
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
-from .config import from_dict, read_toml, recipe_hash
+from .config import add_set_argument, apply_overrides, from_dict, read_toml, recipe_hash
 from .errors import UserError
 from .geometry import integrate_velocity, pose_errors
 from .manifest import SHARD_DIR, Manifest, ShardEntry, add_shard, locked, manifest_path, write_manifest
@@ -80,9 +81,10 @@ class DaggerSettings:
         return float(self.beta_start + (self.beta_end - self.beta_start) * f)
 
 
-def load_dagger_recipe(path: str | Path) -> tuple[DataRecipe, DaggerSettings]:
-    """A data recipe with an optional ``[dagger]`` table."""
-    data = read_toml(path)
+def load_dagger_recipe(path: str | Path, sets: Sequence[str] = ()) -> tuple[DataRecipe, DaggerSettings]:
+    """A data recipe with an optional ``[dagger]`` table; ``sets``: ``key.path=value``
+    overrides (``dagger.gain=2`` among them), as ``--set`` gives them."""
+    data = apply_overrides(read_toml(path), sets)
     dagger = data.pop("dagger", {})
     if not isinstance(dagger, dict):
         from .errors import ConfigError
@@ -301,10 +303,11 @@ def configure_parser(p) -> None:
     p.add_argument("--workers", type=int, default=1, help="collector processes")
     p.add_argument("--episodes", type=int, default=0, help="episodes per worker (0: until stopped)")
     p.add_argument("--seconds", type=float, default=0.0, help="stop after about this long (0: no limit)")
+    add_set_argument(p)
 
 
 def run(args) -> int:
-    recipe, settings = load_dagger_recipe(args.recipe)
+    recipe, settings = load_dagger_recipe(args.recipe, args.set)
     if args.workers < 1:
         raise UserError("--workers must be at least 1")
     if not Path(args.run).is_dir():

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
+from .config import add_set_argument
 from .errors import UserError
 from .fileio import file_sha256
 from .geometry import invert_pose, normalized_label, relative_pose
@@ -413,17 +414,12 @@ def configure_parser(p) -> None:
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
     p.add_argument("--engine", choices=["local", "ray"], default="local", help="local process pool or Ray tasks")
     p.add_argument("--ray-address", default=None, help="address of an existing Ray cluster (engine ray)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a recipe value")
+    add_set_argument(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args) -> int:
-    from .config import apply_override, parse_override
-
-    overrides: dict = {}
-    for text in args.set:
-        apply_override(overrides, *parse_override(text))
-    recipe = load_data_recipe(args.recipe, overrides)
+    recipe = load_data_recipe(args.recipe, sets=args.set)
     if args.workers < 1:
         raise UserError("--workers must be at least 1")
     generate(recipe, args.out, args.workers, args.engine, args.ray_address, progress=not args.no_progress)

@@ -12,6 +12,8 @@ import time
 
 import numpy as np
 
+from .config import add_set_argument
+from .errors import UserError
 from .geometry import Intrinsics, pose_errors
 
 MODES = ("default", "textureless", "illumination")
@@ -86,23 +88,24 @@ def configure_parser(parser) -> None:
                         "else pybullet_data)")
     parser.add_argument("--engine", choices=("tiny", "egl"), default=None, help="default: the recipe's, else tiny")
     parser.add_argument("--columns", type=int, default=2)
+    add_set_argument(parser)
 
 
 def run(args) -> int:
     from .contact_sheet import contact_sheet
-    from .errors import UserError
-
     from .render import ENGINES
 
     if args.pairs < 1 or (args.size is not None and args.size < 16):
         raise UserError("--pairs must be >= 1 and --size >= 16")
     scene_cfg = pose_cfg = K = None
     scale, engine = 1.0, "tiny"
+    if args.set and not args.recipe:
+        raise UserError("--set overrides a recipe's values: name the recipe")
     if args.recipe:
         from .recipe import load_data_recipe
 
         try:
-            recipe = load_data_recipe(args.recipe)
+            recipe = load_data_recipe(args.recipe, sets=args.set)
         except ValueError as exc:  # a config value out of range
             raise UserError(str(exc), args.recipe) from None
         scene_cfg, pose_cfg, scale, engine = recipe.scene, recipe.poses, recipe.scene_scale, recipe.renderer

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Sequence
 
-from .config import from_dict, optional_key, read_toml, recipe_hash, to_dict
+from .config import apply_overrides, from_dict, optional_key, read_toml, recipe_hash, to_dict
 from .geometry import Intrinsics
 from .sampling import PoseConfig
 from .scene import SceneConfig
@@ -132,14 +132,16 @@ class DataRecipe:
         return to_dict(self)
 
 
-def load_data_recipe(path: str | Path, overrides: dict | None = None) -> DataRecipe:
-    """Read a data recipe TOML file into a :class:`DataRecipe`."""
+def load_data_recipe(path: str | Path, overrides: dict | None = None, sets: Sequence[str] = ()) -> DataRecipe:
+    """Read a data recipe TOML file into a :class:`DataRecipe`: ``overrides``, a table, is
+    merged over the file's (for code), then ``sets``, ``key.path=value`` strings as ``--set``
+    gives them, are applied."""
     data = read_toml(path)
     if overrides:
         from .config import deep_merge
 
         data = deep_merge(data, overrides)
-    return from_dict(DataRecipe, data, path)
+    return from_dict(DataRecipe, apply_overrides(data, sets), path)
 
 
 def recipe_from_dict(d: dict, source: str = "dataset.json") -> DataRecipe:

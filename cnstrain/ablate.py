@@ -13,10 +13,11 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
-from cnsdata.config import from_dict, read_toml
+from cnsdata.config import add_set_argument, apply_overrides, from_dict, read_toml
 from cnsdata.errors import UserError
 
 from .recipe import load_train_recipe
@@ -45,8 +46,10 @@ class AblationRecipe:
             raise ValueError("smooth must be at least 1")
 
 
-def load_ablation(path: str | Path) -> AblationRecipe:
-    return from_dict(AblationRecipe, read_toml(path), path)
+def load_ablation(path: str | Path, sets: Sequence[str] = ()) -> AblationRecipe:
+    """Read an ablation recipe; ``sets``: ``key.path=value`` overrides of its own keys (as
+    ``--set`` gives them; ``overrides`` is the list applied to every run)."""
+    return from_dict(AblationRecipe, apply_overrides(read_toml(path), sets), path)
 
 
 def _smooth(y: np.ndarray, k: int) -> np.ndarray:
@@ -141,9 +144,9 @@ def write_outputs(out: Path, recipe: AblationRecipe, runs, report_steps, summary
     return [out / "ablation.json", out / "ablation.md", out / "ablation.png"]
 
 
-def ablate(recipe_path: str | Path, out: str | Path, progress: bool = True) -> dict:
+def ablate(recipe_path: str | Path, out: str | Path, progress: bool = True, sets: Sequence[str] = ()) -> dict:
     recipe_path = Path(recipe_path)
-    recipe = load_ablation(recipe_path)
+    recipe = load_ablation(recipe_path, sets)
     out = Path(out)
     runs: dict[str, dict[int, Path]] = {}
     total_steps = 0
@@ -171,9 +174,10 @@ def ablate(recipe_path: str | Path, out: str | Path, progress: bool = True) -> d
 def configure_parser(p) -> None:
     p.add_argument("recipe", help="ablation recipe (TOML), e.g. recipes/ablations/S-P-M.toml")
     p.add_argument("--out", required=True, help="output directory (runs/ inside; resumable)")
+    add_set_argument(p)
     p.add_argument("--no-progress", action="store_true")
 
 
 def run(args) -> int:
-    ablate(args.recipe, args.out, progress=not args.no_progress)
+    ablate(args.recipe, args.out, progress=not args.no_progress, sets=args.set)
     return 0

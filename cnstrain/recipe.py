@@ -11,10 +11,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Sequence
 
-from cnsdata.config import (apply_override, deep_merge, from_dict, optional_key, parse_override, read_toml, recipe_hash,
-                            to_dict)
+from cnsdata.config import apply_overrides, deep_merge, from_dict, optional_key, read_toml, recipe_hash, to_dict
 from cnsdata.errors import ConfigError
 
 from .model.config import ModelConfig
@@ -246,13 +245,11 @@ def _read_with_extends(path: Path, depth: int = 0) -> dict:
     return deep_merge(_read_with_extends(parent_path, depth + 1), data)
 
 
-def load_train_recipe(path: str | Path, overrides: list[str] = ()) -> TrainRecipe:
-    """Read a training recipe, following ``extends`` and applying ``key.path=value`` overrides."""
+def load_train_recipe(path: str | Path, sets: Sequence[str] = ()) -> TrainRecipe:
+    """Read a training recipe, following ``extends`` and applying ``key.path=value``
+    overrides (``sets``, as ``--set`` gives them)."""
     path = Path(path)
-    data = _read_with_extends(path)
-    for text in overrides:
-        apply_override(data, *parse_override(text))
-    return from_dict(TrainRecipe, data, path)
+    return from_dict(TrainRecipe, apply_overrides(_read_with_extends(path), sets), path)
 
 
 def recipe_from_dict(d: dict, source: str = "recipe.json") -> TrainRecipe:

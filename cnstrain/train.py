@@ -26,7 +26,7 @@ from pathlib import Path
 
 import torch
 
-from cnsdata.config import from_dict
+from cnsdata.config import add_set_argument, from_dict
 from cnsdata.errors import UserError
 from cnsdata.fileio import atomic_write_text
 
@@ -581,7 +581,7 @@ def _loop(recipe, run_dir, dist, device, model, net, optimizer, scaler, streams,
 def configure_parser(p) -> None:
     p.add_argument("recipe", help="training recipe (TOML), e.g. recipes/train/tiny-P.toml")
     p.add_argument("--run-dir", default=None, help="run directory (default runs/NAME); an existing one resumes")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a recipe value")
+    add_set_argument(p)
     p.add_argument("--no-progress", action="store_true")
 
 

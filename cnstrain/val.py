@@ -13,6 +13,7 @@ import json
 
 import torch
 
+from cnsdata.config import add_set_argument
 from cnsdata.errors import UserError
 
 from .checkpoint import model_file
@@ -97,7 +98,7 @@ def configure_parser(p) -> None:
     p.add_argument("weights", nargs="*", help="run directory, checkpoint folder or model.safetensors")
     p.add_argument("--constant", action="store_true",
                    help="also score the best constant prediction (fitted on the train split) on the same batches")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a recipe value")
+    add_set_argument(p)
     p.add_argument("--json", action="store_true", help="one JSON object per line")
 
 

@@ -5,7 +5,8 @@ from typing import Literal
 
 import pytest
 
-from cnsdata.config import apply_override, deep_merge, from_dict, parse_override, read_toml, recipe_hash, to_dict
+from cnsdata.config import (SET_HELP, apply_override, apply_overrides, deep_merge, from_dict, parse_override, read_toml,
+                            recipe_hash, to_dict)
 from cnsdata.errors import ConfigError, UserError
 
 
@@ -76,3 +77,59 @@ def test_overrides_and_merge():
     r = from_dict(Outer, data)
     assert (r.steps, r.inner.names, r.mode, r.path) == (7, ("a", "b"), "b", "runs/x")
     assert deep_merge({"a": {"x": 1, "y": 2}, "b": 1}, {"a": {"y": 3}}) == {"a": {"x": 1, "y": 3}, "b": 1}
+
+
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+
+RECIPE_COMMANDS = {  # every command that reads a recipe, and a recipe it takes
+    ("cnsdata", "generate"): ["recipes/data/tiny.toml", "--out", "x"],
+    ("cnsdata", "preview"): ["recipes/data/tiny.toml", "--out", "x.png"],
+    ("cnsdata", "dagger"): ["--run", "r", "--out", "x"],
+    ("cnstrain", "fit"): ["recipes/train/tiny-P.toml"],
+    ("cnstrain", "val"): ["recipes/train/tiny-P.toml", "w"],
+    ("cnstrain", "ablate"): ["recipes/ablations/tiny-S-P-M.toml", "--out", "x"],
+    ("cnstrain", "eval"): ["--bench", "recipes/bench/sim-v1-default.toml"],
+}
+
+
+@pytest.mark.parametrize("prog,command", sorted(RECIPE_COMMANDS))
+def test_every_recipe_command_takes_set(prog, command):
+    """One flag, from one function: repeatable ``--set KEY=VALUE`` into ``args.set``."""
+    import importlib
+
+    from cnsdata.cli import build_parser
+
+    cli = importlib.import_module(f"{prog}.cli")
+    parser, modules = build_parser(prog, "0", [c for c in cli.COMMANDS if c[0] == command])
+    module, sub = modules[command]
+    importlib.import_module(module).configure_parser(sub)
+    args = parser.parse_args([command, *RECIPE_COMMANDS[prog, command], "--set", "a.b=1", "--set", "c='x y'"])
+    assert args.set == ["a.b=1", "c='x y'"]
+    flag = next(a for a in sub._actions if "--set" in a.option_strings)
+    assert flag.help == SET_HELP
+
+
+def test_every_recipe_loader_applies_sets():
+    from cnsdata.dagger import load_dagger_recipe
+    from cnsdata.recipe import load_data_recipe
+    from cnstrain.ablate import load_ablation
+    from cnstrain.evaluate.bench import load_bench_recipe
+    from cnstrain.recipe import load_train_recipe
+
+    data = load_data_recipe(ROOT / "recipes/data/tiny.toml", {"output": {"num_shards": 3}}, ["seed=41", "output.samples_per_shard=4"])
+    assert (data.seed, data.output.num_shards, data.output.samples_per_shard) == (41, 3, 4)
+    recipe, settings = load_dagger_recipe(ROOT / "recipes/data/tiny-dagger.toml", ["dagger.gain=0.25", "seed=9"])
+    assert (settings.gain, recipe.seed) == (0.25, 9)
+    assert load_train_recipe(ROOT / "recipes/train/tiny-P.toml", ["train.steps=30"]).train.steps == 30
+    assert load_bench_recipe(ROOT / "recipes/bench/sim-v1-default.toml", ["episodes=2"]).episodes == 2
+    assert load_ablation(ROOT / "recipes/ablations/tiny-S-P-M.toml", ["seeds=[5]"]).seeds == (5,)
+    with pytest.raises(UserError, match="not of the form"):
+        load_train_recipe(ROOT / "recipes/train/tiny-P.toml", ["train.steps"])
+
+
+def test_apply_overrides_in_order_in_place():
+    data = {"a": {"x": 1}}
+    assert apply_overrides(data, ["a.y=[1, 2]", "a.x=2", "b=plain text", "a.x=3"]) is data
+    assert data == {"a": {"x": 3, "y": [1, 2]}, "b": "plain text"}
+    with pytest.raises(UserError, match="'b' is not a table"):
+        apply_overrides(data, ["b.c=1"])

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from cnsdata.config import add_set_argument
 from cnsdata.errors import UserError
 
 from .bench import (Benchmark, BenchRecipe, Episode, LoopConfig, build_benchmark, load_bench_recipe,
@@ -48,6 +49,7 @@ def configure_parser(p) -> None:
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--build", nargs="+", metavar="RECIPE", help="build benchmark manifests from bench recipes")
+    add_set_argument(p)  # bench recipe values (--bench RECIPE.toml, --build)
     p.add_argument("--table", nargs="+", metavar="DIR", help="print one table of several eval output directories")
 
 
@@ -96,7 +98,7 @@ def run(args) -> int:
         if not args.out:
             raise UserError("--build needs --out (the manifest folder, e.g. manifests/benchmarks)")
         for path in args.build:
-            recipe = load_bench_recipe(path)
+            recipe = load_bench_recipe(path, args.set)
             dest = write_manifest(build_benchmark(recipe, progress=not args.no_progress), Path(args.out) / f"{recipe.name}.json")
             print(f"cnstrain eval: wrote {dest} ({recipe.episodes} episodes, recipe {recipe.hash[:12]})")
         return 0
@@ -115,7 +117,8 @@ def run(args) -> int:
         raise UserError("--episodes must be at least 1")
     if args.max_steps is not None and args.max_steps < 1:
         raise UserError("--max-steps must be at least 1")
-    res = evaluate_policy(policy, args.bench, args.out, args.workers, args.episodes, plots=not args.no_plots,
+    bench = load_benchmark(args.bench, progress=not args.no_progress, sets=args.set)
+    res = evaluate_policy(policy, bench, args.out, args.workers, args.episodes, plots=not args.no_plots,
                           progress=not args.no_progress, label=args.label, max_steps=args.max_steps, hybrid=not args.no_hybrid,
                           focal_aware=not args.focal_unaware, kalman=args.kalman, kalman_q=args.kalman_q,
                           kalman_r=args.kalman_r, device=args.device)

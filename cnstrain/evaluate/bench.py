@@ -32,11 +32,11 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Sequence
 
 import numpy as np
 
-from cnsdata.config import ConfigError, from_dict, read_toml, recipe_hash, to_dict
+from cnsdata.config import ConfigError, apply_overrides, from_dict, read_toml, recipe_hash, to_dict
 from cnsdata.errors import UserError
 from cnsdata.geometry import Intrinsics, invert_pose, pose_errors
 from cnsdata.sampling import PoseConfig
@@ -172,8 +172,9 @@ class BenchRecipe:
         )
 
 
-def load_bench_recipe(path: str | Path) -> BenchRecipe:
-    return from_dict(BenchRecipe, read_toml(path), path)
+def load_bench_recipe(path: str | Path, sets: Sequence[str] = ()) -> BenchRecipe:
+    """Read a bench recipe; ``sets``: ``key.path=value`` overrides, as ``--set`` gives them."""
+    return from_dict(BenchRecipe, apply_overrides(read_toml(path), sets), path)
 
 
 # ------------------------------------------------------------------------------ episodes
@@ -293,18 +294,21 @@ DEFAULT_MANIFEST_DIR = Path(__file__).resolve().parents[2] / "manifests" / "benc
 
 
 def load_benchmark(path: str | Path, manifest_dir: str | Path | None = DEFAULT_MANIFEST_DIR,
-                   progress: bool = False) -> Benchmark:
-    """A benchmark from a manifest (.json) or a bench recipe (.toml).
+                   progress: bool = False, sets: Sequence[str] = ()) -> Benchmark:
+    """A benchmark from a manifest (.json) or a bench recipe (.toml), with ``sets`` (the
+    ``key.path=value`` overrides of ``--set``, recipes only) applied.
 
     For a recipe, the committed manifest ``manifest_dir/NAME.json`` is used when its recipe
     hash matches (it is what building would give); otherwise the episodes are built.
     """
     path = Path(path)
+    if path.suffix == ".json" and sets:
+        raise UserError("--set overrides a bench recipe's values, not a manifest's: give the recipe (.toml)", path)
     if path.suffix == ".json":
         return read_manifest(path)
     if path.suffix != ".toml":
         raise UserError("--bench must be a bench recipe (.toml) or a benchmark manifest (.json)", path)
-    recipe = load_bench_recipe(path)
+    recipe = load_bench_recipe(path, sets)
     if manifest_dir is not None:
         cand = Path(manifest_dir) / f"{recipe.name}.json"
         if cand.is_file():
