@@ -38,15 +38,14 @@ are those it drew before these measures):
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import os
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from ._pybullet import c_output_discarded
 from .catalog import load_catalog
 from .fileio import atomic_write_bytes
 from .geometry import Intrinsics, invert_pose
@@ -151,36 +150,6 @@ def ground_obj(half: float, repeat: float) -> str:
     return os.path.abspath(path)
 
 
-@contextlib.contextmanager
-def _c_stdout_discarded():
-    """Send what C code prints to stdout meanwhile to /dev/null (the EGL plugin prints its GL
-    strings each time it loads). What C stdio had buffered before goes too: pybullet's
-    earlier output (its build banner, which :mod:`cnsdata._pybullet` discards at exit anyway,
-    and where stdout is not a terminal the plugin's first GL strings, discarded likewise)."""
-    try:
-        sys.stdout.flush()
-    except (OSError, ValueError, AttributeError):
-        pass
-    try:
-        saved, devnull = os.dup(1), os.open(os.devnull, os.O_WRONLY)
-    except OSError:
-        yield
-        return
-    try:
-        os.dup2(devnull, 1)
-        yield
-    finally:
-        try:
-            import ctypes
-
-            ctypes.CDLL(None).fflush(None)
-        except Exception:  # no C library to flush: its buffer is written later, wherever fd 1 is
-            pass
-        os.dup2(saved, 1)
-        os.close(saved)
-        os.close(devnull)
-
-
 def depth_from_buffer(buf: np.ndarray, near: float, far: float) -> np.ndarray:
     """Metres along the optical axis from an OpenGL depth buffer in [0, 1]; 0 where empty."""
     buf = np.asarray(buf, dtype=np.float64)
@@ -282,7 +251,7 @@ class Renderer:
         on the wrong shape or image, mostly none). Textures are loaded again."""
         from ._pybullet import connect_direct
 
-        with _c_stdout_discarded():  # the plugin prints as it goes and comes
+        with c_output_discarded(1):  # the plugin prints as it goes and comes
             self.close()
             self.client = connect_direct()
             self._load_egl()
