@@ -303,7 +303,9 @@ def generate(
     """Build (or finish) the dataset of ``recipe`` in ``out_dir``; returns its manifest.
 
     ``stats``, when given, receives the totals of the shards built (samples, scenes, summed
-    worker seconds, seconds inside the renderer, rejections)."""
+    worker seconds, seconds inside the renderer, rejections). A write that fails (a full
+    disk) is a :class:`UserError` of one line: the finished shards stay in the manifest and
+    the same call resumes."""
     out_dir = Path(out_dir)
     (out_dir / SHARD_DIR).mkdir(parents=True, exist_ok=True)
     existing, pending = plan(recipe, out_dir)
@@ -313,10 +315,13 @@ def generate(
         return m
     base = existing or _new_manifest(recipe)
     if existing is None:
-        with locked(out_dir):
-            from .manifest import write_manifest
+        from .manifest import write_manifest
 
-            write_manifest(out_dir, base)
+        try:
+            with locked(out_dir):
+                write_manifest(out_dir, base)
+        except OSError as exc:
+            raise _write_failure(exc, out_dir, 0, recipe.output.num_shards) from None
     for k in pending:  # leftovers of an interrupted run are rebuilt from scratch
         (out_dir / SHARD_DIR / (shard_name(k) + ".partial")).unlink(missing_ok=True)
 
@@ -330,19 +335,17 @@ def generate(
     t0 = time.perf_counter()
     revision = git_revision()  # once per build: every shard of it records the same revision
     args = [(recipe.to_dict(), k, str(out_dir), revision) for k in pending]
-    for entry_d, stats_d in _run(args, workers, engine, ray_address):
-        manifest = add_shard(out_dir, ShardEntry(**entry_d))
-        s = ShardStats(**stats_d)
-        totals.samples += s.samples
-        totals.scenes += s.scenes
-        totals.render_s += s.render_s
-        totals.assemble_s += s.assemble_s
-        totals.load_s += s.load_s
-        totals.wall_s += s.wall_s
-        for key, n in s.rejections.items():
-            totals.rejections[key] = totals.rejections.get(key, 0) + n
-        bar.update(s.samples)
-    bar.close()
+    done = recipe.output.num_shards - len(pending)
+    try:
+        for entry_d, stats_d in _run(args, workers, engine, ray_address):
+            manifest = add_shard(out_dir, ShardEntry(**entry_d))
+            done += 1
+            _add_stats(totals, ShardStats(**stats_d))
+            bar.update(stats_d["samples"])
+    except OSError as exc:  # a full disk, say: what is finished stays, the same command resumes
+        raise _write_failure(exc, out_dir, done, recipe.output.num_shards) from None
+    finally:
+        bar.close()
     wall = time.perf_counter() - t0
     share = totals.render_s / totals.wall_s if totals.wall_s else 0.0
     rej = totals.rejections
@@ -355,6 +358,28 @@ def generate(
         f"blank {rej.get('blank_image', 0)}, scenes redrawn {rej.get('scenes_redrawn', 0)}); dataset {out_dir} holds {manifest.num_samples} samples"
     )
     return manifest
+
+
+def _add_stats(totals: ShardStats, s: ShardStats) -> None:
+    """Add one shard's statistics to the build's ``totals``."""
+    totals.samples += s.samples
+    totals.scenes += s.scenes
+    totals.render_s += s.render_s
+    totals.assemble_s += s.assemble_s
+    totals.load_s += s.load_s
+    totals.wall_s += s.wall_s
+    for key, n in s.rejections.items():
+        totals.rejections[key] = totals.rejections.get(key, 0) + n
+
+
+def _write_failure(exc: OSError, out_dir: Path, done: int, planned: int) -> UserError:
+    """The one line a failed write of the build (a worker's or the manifest's) ends with:
+    what failed, on which file when the error names one, how many shards are finished (kept,
+    and listed in the manifest), and that running the same command again resumes."""
+    what = exc.strerror or str(exc)
+    where = f" ({exc.filename})" if exc.filename else ""
+    return UserError(f"writing the dataset failed: {what}{where}; {done} of {planned} shards are done and kept; "
+                     "free space (or fix the cause) and run the same command again to resume", out_dir)
 
 
 def _run(args: list[tuple], workers: int, engine: str, ray_address: str | None):
