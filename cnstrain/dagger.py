@@ -130,7 +130,7 @@ def _collect_star(a):
 
 
 def run(args) -> int:
-    recipe, settings = load_dagger_recipe(args.recipe)
+    recipe, settings = load_dagger_recipe(args.recipe, args.set)
     if args.workers < 1:
         raise UserError("--workers must be at least 1")
     if not Path(args.run).is_dir():
