@@ -63,8 +63,45 @@ def match_accuracy(pred: ServoOutput, match_xy: torch.Tensor) -> tuple[float, in
     within one patch of the true landing point along both axes, number of seen patches)."""
     H16, W16 = pred.grid
     seen = torch.isfinite(match_xy).all(dim=-1)
-    best = pred.scores.argmax(dim=-1)  # [B, N]
+    S = pred.log_scores if pred.log_scores is not None else pred.scores  # the learned S, not a teacher's mix
+    best = S.argmax(dim=-1)  # [B, N]
     centre = torch.stack([(best % W16).float() + 0.5, (best // W16).float() + 0.5], dim=-1)
     close = ((centre - torch.nan_to_num(match_xy, nan=0.0)).abs() <= 1.0).all(dim=-1) & seen
     n = int(seen.sum())
     return (float(close.sum()) / n if n else float("nan")), n
+
+
+def in_window(pred: ServoOutput, match_xy: torch.Tensor, radius_patches: float = 1.0) -> torch.Tensor:
+    """[B, N] bool: seen patches whose true landing point lies within ``radius_patches`` of
+    the coarse match (the argmax of the learned S) along both axes: those the refiner can
+    reach, where its loss and error are taken."""
+    H16, W16 = pred.grid
+    S = pred.log_scores if pred.log_scores is not None else pred.scores
+    best = S.argmax(dim=-1)
+    centre = torch.stack([(best % W16).float() + 0.5, (best // W16).float() + 0.5], dim=-1)
+    seen = torch.isfinite(match_xy).all(dim=-1)
+    return seen & ((centre - torch.nan_to_num(match_xy, nan=0.0)).abs() <= radius_patches).all(dim=-1)
+
+
+def refine_loss(pred: ServoOutput, match_xy: torch.Tensor) -> torch.Tensor:
+    """Mean end-point error (Euclidean, desired patch units) of the refined matches over the
+    patches in reach (:func:`in_window`); 0 with a zero gradient when none is."""
+    with torch.autocast(device_type=match_xy.device.type, enabled=False):
+        ok = in_window(pred, match_xy)
+        err = (pred.refined_xy.float() - torch.nan_to_num(match_xy.float(), nan=0.0)).norm(dim=-1)
+        w = ok.float()
+        return (err * w).sum() / w.sum().clamp_min(1.0)
+
+
+def visibility_loss(pred: ServoOutput, match_xy: torch.Tensor) -> torch.Tensor:
+    """Binary cross-entropy of the visibility logits against "seen in the desired image"
+    (inside it and not occluded: a finite ground-truth match), over every current patch."""
+    seen = torch.isfinite(match_xy).all(dim=-1).float()
+    return F.binary_cross_entropy_with_logits(pred.visibility_logit.float(), seen)
+
+
+@torch.no_grad()
+def refine_errors(pred: ServoOutput, match_xy: torch.Tensor) -> torch.Tensor:
+    """End-point errors (desired patch units) of the refined matches at the patches in reach, 1-D."""
+    ok = in_window(pred, match_xy)
+    return (pred.refined_xy.float() - torch.nan_to_num(match_xy.float(), nan=0.0)).norm(dim=-1)[ok]

@@ -83,13 +83,18 @@ class LossConfig:
     """What the matching loss's cross-entropy is taken against: the one patch holding the
     true landing point ("cell"), or that point spread bilinearly over the four patch centres
     around it ("bilinear", keeps sub-patch position in S)."""
+    refine: float = optional_key(0.0)
+    """End-point error (patch units) of the refined matches (``model.refine``) at the seen
+    patches whose coarse match is within one patch of the truth."""
+    visibility: float = optional_key(0.0)
+    """Binary cross-entropy of the predicted visibility of each current patch (``model.refine``)."""
 
     def __post_init__(self):
-        for name in ("norm", "direction", "matching"):
+        for name in ("norm", "direction", "matching", "refine", "visibility"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1000.0:
                 raise ValueError(f"loss.{name} must be in [0, 1000], got {v}")
-        if self.norm + self.direction + self.matching <= 0:
+        if self.norm + self.direction + self.matching + self.refine + self.visibility <= 0:
             raise ValueError("loss: at least one weight must be positive")
 
 
@@ -157,6 +162,15 @@ class TrainConfig:
     """Start from these weights instead of a fresh initialisation (fine-tuning): a run
     directory (its latest complete checkpoint), a checkpoint directory or a model.safetensors.
     Read once, when the run starts; a resume continues from the run's own checkpoints."""
+    init_modules: tuple[str, ...] = optional_key(())
+    """Parts of the model taken from other weights after ``init_from``, as "module=source"
+    (top-level modules of CNSNet: backbone, matcher, refiner, visibility, fine, fusion,
+    controller; a source as for ``init_from``), e.g. ``["controller=runs/cpu-P-near-truth"]``.
+    Modules that neither ``init_from`` nor these have (a refiner new to the model) keep their
+    fresh initialisation; the run prints which."""
+    freeze: tuple[str, ...] = optional_key(())
+    """Top-level modules trained no further (no gradient, not in the optimiser), e.g.
+    ``["backbone", "matcher"]`` while a refiner learns on their matches."""
     teacher_matches_steps: int = optional_key(0)
     """Teacher forcing of the matches: for the first this many steps the controller's score
     matrix is mixed with the ground truth, ``a S_true + (1 - a) S`` with ``a`` falling linearly
@@ -201,6 +215,12 @@ class DaggerConfig:
             raise ValueError(f"dagger.workers must be at least 1, got {self.workers}")
 
 
+MODEL_MODULES = ("backbone", "matcher", "fine", "fusion", "controller")
+"""Top-level modules of every CNSNet (what ``train.freeze`` and ``train.init_modules`` name)."""
+REFINE_MODULES = ("refiner", "visibility")
+"""Those a ``model.refine`` network adds."""
+
+
 @dataclass(frozen=True)
 class TrainRecipe:
     name: str = "run"
@@ -215,12 +235,24 @@ class TrainRecipe:
     def __post_init__(self):
         if self.schedule.warmup_steps > self.train.steps:
             raise ValueError(f"schedule.warmup_steps ({self.schedule.warmup_steps}) exceeds train.steps ({self.train.steps})")
+        modules = MODEL_MODULES + (REFINE_MODULES if self.model.refine else ())
+        named = list(self.train.freeze)
+        for entry in self.train.init_modules:
+            name, sep, source = entry.partition("=")
+            if not sep or not source.strip():
+                raise ValueError(f"train.init_modules: expected 'module=source', got {entry!r}")
+            named.append(name.strip())
+        for name in named:
+            if name not in modules:
+                raise ValueError(f"train.freeze / train.init_modules: {name!r} is not a module of this model ({', '.join(modules)})")
+        if (self.loss.refine > 0 or self.loss.visibility > 0) and not self.model.refine:
+            raise ValueError("loss.refine and loss.visibility need model.refine = true")
 
     @property
     def matches(self) -> bool:
         """Whether batches carry ground-truth matches (the loss or the metrics need them)."""
         return (self.loss.matching > 0 or self.data.matches or self.model.matches_from == "truth"
-                or self.train.teacher_matches_steps > 0)
+                or self.train.teacher_matches_steps > 0 or self.loss.refine > 0 or self.loss.visibility > 0)
 
     @property
     def hash(self) -> str:

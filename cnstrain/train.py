@@ -31,7 +31,7 @@ from cnsdata.errors import UserError
 from cnsdata.fileio import atomic_write_text
 
 from .checkpoint import latest_checkpoint, load_checkpoint, prune, save_checkpoint
-from .losses import match_accuracy, matching_loss, servo_loss
+from .losses import match_accuracy, matching_loss, refine_errors, refine_loss, servo_loss, visibility_loss
 from .model import CNSNet
 from .recipe import TrainRecipe, load_train_recipe, recipe_differences
 
@@ -153,7 +153,7 @@ def plot_losses(run_dir: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    keys = ["loss", "loss_norm", "loss_dir"] + (["loss_match"] if "loss_match" in train[0] else [])
+    keys = ["loss", "loss_norm", "loss_dir"] + [k for k in ("loss_match", "loss_refine", "loss_vis") if k in train[0]]
     has_acc = any("val_match_acc" in r for r in val)
     fig, axes = plt.subplots(1, len(keys) + has_acc, figsize=(4.4 * (len(keys) + has_acc), 3.6))
     if has_acc:
@@ -328,15 +328,18 @@ def _to(batch: dict, device: torch.device) -> dict:
 
 def recipe_loss(out, batch: dict, recipe: TrainRecipe) -> tuple[torch.Tensor, dict]:
     """The recipe's weighted loss of one batch and its terms (detached floats are the caller's):
-    (total, {"loss_norm", "loss_dir"[, "loss_match"]})."""
+    (total, {"loss_norm", "loss_dir"[, "loss_match"][, "loss_refine", "loss_vis"]})."""
     w = recipe.loss
     total, ln, ld = servo_loss(out, batch["label"], w.norm, w.direction)
     terms = {"loss_norm": ln, "loss_dir": ld}
     if "match_xy" in batch and out.log_scores is not None:
-        lm = matching_loss(out, batch["match_xy"], w.matching_target)
-        terms["loss_match"] = lm
-        if w.matching > 0:
-            total = total + w.matching * lm
+        terms["loss_match"] = matching_loss(out, batch["match_xy"], w.matching_target)
+        if out.refined_xy is not None:
+            terms["loss_refine"] = refine_loss(out, batch["match_xy"])
+            terms["loss_vis"] = visibility_loss(out, batch["match_xy"])
+        for key, weight in (("loss_match", w.matching), ("loss_refine", w.refine), ("loss_vis", w.visibility)):
+            if key in terms and weight > 0:
+                total = total + weight * terms[key]
     return total, terms
 
 
@@ -345,12 +348,15 @@ def validation_loss(model, loader_factory, recipe: TrainRecipe, device) -> dict 
     """Validation on the first ``val_batches`` batches of the val split: ``val_loss`` (the
     velocity terms with the recipe's weights, comparable across matching weights),
     ``val_loss_norm``, ``val_loss_dir``, and with ground-truth matches ``val_loss_match`` and
-    ``val_match_acc`` (share of seen patches matched within one patch)."""
+    ``val_match_acc`` (share of seen patches matched within one patch); with a refiner also
+    ``val_loss_refine``, ``val_loss_vis``, ``val_refine_px`` / ``val_refine_px_median`` (end-point
+    error in model pixels of the refined matches in reach) and ``val_vis_acc``."""
     it = loader_factory()
     if it is None:
         return None
     model.eval()
     sums, n, hits, seen = {}, 0, 0.0, 0
+    errors, vis_hits, vis_n = [], 0, 0
     w = recipe.loss
     with autocast_for(recipe, device):
         for i, batch in enumerate(it):
@@ -369,12 +375,23 @@ def validation_loss(model, loader_factory, recipe: TrainRecipe, device) -> dict 
                 acc, m = match_accuracy(out, b["match_xy"])
                 if m:
                     hits, seen = hits + acc * m, seen + m
+                if out.refined_xy is not None:
+                    errors.append(refine_errors(out, b["match_xy"]).cpu())
+                    truth = torch.isfinite(b["match_xy"]).all(dim=-1)
+                    vis_hits += int(((out.visibility_logit > 0) == truth).sum())
+                    vis_n += truth.numel()
     model.train()
     if not n:
         return None
     result = {k: v / n for k, v in sums.items()}
     if seen:
         result["val_match_acc"] = hits / seen
+    if errors and sum(e.numel() for e in errors):
+        px = torch.cat(errors) * recipe.model.patch
+        result["val_refine_px"] = float(px.mean())
+        result["val_refine_px_median"] = float(px.median())
+    if vis_n:
+        result["val_vis_acc"] = vis_hits / vis_n
     return result
 
 
@@ -399,6 +416,8 @@ def fit(recipe: TrainRecipe, run_dir: str | Path, progress: bool = True) -> dict
 
     torch.manual_seed(t_cfg.seed)
     model = CNSNet(recipe.model).to(device)
+    for name in t_cfg.freeze:
+        getattr(model, name).requires_grad_(False)
     optimizer = torch.optim.AdamW(
         param_groups(model, recipe.optim.weight_decay),
         lr=recipe.optim.lr,
@@ -418,12 +437,18 @@ def fit(recipe: TrainRecipe, run_dir: str | Path, progress: bool = True) -> dict
         streams.load_state_dict(state["loader"])
         if dist.main:
             print(f"cnstrain fit: resuming {run_dir} from step {step} ({ckpt.name})")
-    elif t_cfg.init_from:
-        init_weights(model, t_cfg.init_from)
+    elif t_cfg.init_from or t_cfg.init_modules:
+        fresh = init_weights(model, t_cfg.init_from) if t_cfg.init_from else []
+        for entry in t_cfg.init_modules:
+            name, _, source = (part.strip() for part in entry.partition("="))
+            init_weights(model, source, (name,))
+            fresh = [m for m in fresh if m != name]
         if dist.main:
             # The starting point is checkpoint 0: a resume, and DAgger collectors, start from it.
             save_checkpoint(run_dir, 0, model, optimizer, scaler, _trainer_state(0, streams, None, None, 0.0, recipe))
-            print(f"cnstrain fit: {recipe.name} starts from the weights of {t_cfg.init_from}")
+            parts = ([t_cfg.init_from] if t_cfg.init_from else []) + list(t_cfg.init_modules)
+            print(f"cnstrain fit: {recipe.name} starts from the weights of {', '.join(parts)}"
+                  + (f" (fresh: {', '.join(fresh)})" if fresh else ""))
     budget_s = t_cfg.max_minutes * 60.0
     if step >= t_cfg.steps or (budget_s and spent_s >= budget_s):
         if dist.main:
@@ -455,18 +480,37 @@ def fit(recipe: TrainRecipe, run_dir: str | Path, progress: bool = True) -> dict
     return {"run_dir": str(run_dir), "step": step, "best_val": best_val, "best_step": best_step}
 
 
-def init_weights(model: CNSNet, source: str) -> None:
-    """Load the weights of ``source`` (run dir, checkpoint or safetensors) into ``model``."""
+def init_weights(model: CNSNet, source: str, modules: tuple[str, ...] = ()) -> list[str]:
+    """Load the weights of ``source`` (run dir, checkpoint or safetensors) into ``model``: all
+    of them, or those of the top-level ``modules`` only. A module the source has none of (a
+    refiner new to the model) keeps its initialisation; returns those modules' names. A module
+    the source has in part, or with other shapes, is a UserError naming the file."""
     from safetensors.torch import load_file
 
     from .checkpoint import model_file
 
     path = model_file(source)
+    state = load_file(str(path))
+    own = model.state_dict()
+
+    def top(key: str) -> str:
+        return key.split(".", 1)[0]
+
+    if modules:
+        state = {k: v for k, v in state.items() if top(k) in modules}
+    wanted = {k for k in own if not modules or top(k) in modules}
+    absent = sorted({top(k) for k in wanted - set(state)})
+    partial = [m for m in absent if any(top(k) == m for k in state)] + [m for m in modules if m in absent]
+    unexpected = sorted(set(state) - set(own))
     try:
-        model.load_state_dict(load_file(str(path)))
+        if partial or unexpected:
+            raise ValueError(f"module {(partial or unexpected)[0].split('.')[0]!r} "
+                             + ("is missing or incomplete" if partial else "is not in this model"))
+        model.load_state_dict(state, strict=False)
     except (RuntimeError, ValueError) as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise UserError(f"train.init_from: weights do not fit this recipe's model ({first})", path) from None
+    return absent
 
 
 def _trainer_state(step, streams, best_val, best_step, spent_s, recipe) -> dict:
@@ -503,7 +547,7 @@ def _loop(recipe, run_dir, dist, device, model, net, optimizer, scaler, streams,
         for g in optimizer.param_groups:
             g["lr"] = lr
         optimizer.zero_grad(set_to_none=True)
-        sums = torch.zeros(4, dtype=torch.float64)
+        sums = None  # [total, *terms] in the terms' order, averaged over micro-batches
         for micro in range(t_cfg.grad_accum):
             batch = _to(streams.next_batch(), device)
             sync = micro == t_cfg.grad_accum - 1 or dist.world_size == 1
@@ -513,9 +557,9 @@ def _loop(recipe, run_dir, dist, device, model, net, optimizer, scaler, streams,
                     out = net(batch["current"], batch["desired"], batch.get("match_xy"), teacher_at(step, recipe))
                 total, terms = recipe_loss(out, batch, recipe)
                 scaler.scale(total / t_cfg.grad_accum).backward()
-            lm = float(terms["loss_match"].detach()) if "loss_match" in terms else 0.0
-            sums += torch.tensor([float(total.detach()), float(terms["loss_norm"].detach()),
-                                  float(terms["loss_dir"].detach()), lm], dtype=torch.float64) / t_cfg.grad_accum
+            values = torch.tensor([float(total.detach())] + [float(v.detach()) for v in terms.values()],
+                                  dtype=torch.float64) / t_cfg.grad_accum
+            sums = values if sums is None else sums + values
             samples_window += batch["label"].shape[0] * dist.world_size
         scaler.unscale_(optimizer)
         if recipe.optim.grad_clip > 0:
@@ -539,9 +583,7 @@ def _loop(recipe, run_dir, dist, device, model, net, optimizer, scaler, streams,
             row = {
                 "step": step,
                 "loss": float(sums[0]),
-                "loss_norm": float(sums[1]),
-                "loss_dir": float(sums[2]),
-                **({"loss_match": float(sums[3])} if recipe.matches and recipe.model.matches_from != "truth" else {}),
+                **{key: float(v) for key, v in zip(terms, sums[1:])},
                 "lr": lr,
                 **({"teacher": teacher_at(step - 1, recipe)} if t_cfg.teacher_matches_steps else {}),
                 "grad_norm": grad_norm,

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
 
-from cnsdata.config import optional_key
+from cnsdata.config import OMIT_AT_DEFAULT, optional_key
 
 REPRESENTATIONS = ("P", "S", "M")
 LAYER_KINDS = ("self", "cross")
@@ -89,6 +89,18 @@ class ModelConfig:
     CNN, fusion and controller alone on a perfect matcher, bounding what they can reach. A
     "truth" policy reads depth and poses (privileged) in closed loop."""
 
+    refine: bool = optional_key(False)
+    """Refine each coarse match below the patch (cnstrain.model.refine: stride-4 features,
+    a window of one patch around the coarse match) and condition the controller on the refined
+    matches, each row weighted by a predicted visibility, instead of on S itself. Trained by
+    ``loss.refine`` and ``loss.visibility``."""
+
+    refine_width: int = optional_key(32)
+    """Channels of the refiner's stride-4 features."""
+
+    refine_radius: int = optional_key(4)
+    """Half-size of the refinement window in stride-4 cells (4: one patch each way)."""
+
     def __post_init__(self):
         if self.matches_from not in MATCH_SOURCES:
             raise ValueError(f"ModelConfig.matches_from must be one of {MATCH_SOURCES}, got {self.matches_from!r}")
@@ -99,7 +111,8 @@ class ModelConfig:
                 raise ValueError(f"ModelConfig.{name} must be a positive integer, got {v!r}")
 
         for name in ("image_size", "patch", "width", "depth", "heads", "anchors", "fine_width",
-                     "controller_width", "controller_depth", "pretrained_depth"):
+                     "controller_width", "controller_depth", "pretrained_depth", "refine_width",
+                     "refine_radius"):
             positive_int(name)
         for name in ("mlp_ratio", "temperature", "rope_theta"):
             v = getattr(self, name)
@@ -122,6 +135,10 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.matching_layers must be a list of 'self'/'cross', got {layers!r}")
         if self.representation not in REPRESENTATIONS:
             raise ValueError(f"ModelConfig.representation must be one of {REPRESENTATIONS}, got {self.representation!r}")
+        if not isinstance(self.refine, bool):
+            raise ValueError(f"ModelConfig.refine must be true or false, got {self.refine!r}")
+        if self.refine and self.matches_from == "truth":
+            raise ValueError("ModelConfig.refine needs learned matches (matches_from = 'learned')")
         if not isinstance(self.freeze_backbone, bool):
             raise ValueError(f"ModelConfig.freeze_backbone must be true or false, got {self.freeze_backbone!r}")
         if not isinstance(self.pretrained_backbone, str):
@@ -134,8 +151,9 @@ class ModelConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["matching_layers"] = list(self.matching_layers)
-        if d["matches_from"] == "learned":  # left out at its default: older files stay as they were
-            del d["matches_from"]
+        for f in fields(self):  # keys added later are left out at their default: older files stay as they were
+            if f.metadata.get(OMIT_AT_DEFAULT) and d[f.name] == f.default:
+                del d[f.name]
         return d
 
     @classmethod

@@ -17,6 +17,7 @@ from .config import ModelConfig
 from .controller import Controller
 from .fine import FineCNN, Fusion
 from .matching import MatchingTransformer, score_matrix, true_score_matrix
+from .refine import FineMatcher, argmax_centres
 from .pretrained import PretrainedBackbone, TimmViTB16, load_timm_vit_b16
 from .representation import representation_channels, representation_M, representation_P, representation_S
 from .rope import patch_positions
@@ -36,6 +37,10 @@ class ServoOutput(NamedTuple):
     """(H16, W16) patch grid of both images."""
     log_scores: torch.Tensor | None = None
     """[B, N_c, N_d] log S (fp32, finite), for the matching loss."""
+    refined_xy: torch.Tensor | None = None
+    """[B, N_c, 2] refined matches in desired patch units (``model.refine``), for its loss."""
+    visibility_logit: torch.Tensor | None = None
+    """[B, N_c] logit that current patch i is seen in the desired image (``model.refine``)."""
 
     def velocity(self) -> torch.Tensor:
         """[B, 6] normalised velocity sigma(l) dir / |dir|."""
@@ -61,6 +66,9 @@ class CNSNet(nn.Module):
         self.register_buffer("mean", torch.tensor(self.backbone.mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(self.backbone.std).view(1, 3, 1, 1), persistent=False)
         self.matcher = MatchingTransformer(c.width, c.heads, c.matching_layers, c.mlp_ratio, c.rope_theta)
+        if c.refine:
+            self.refiner = FineMatcher(c.refine_width, c.refine_radius)
+            self.visibility = nn.Linear(c.width, 1)
         self.fine = FineCNN(c.fine_width)
         self.fusion = Fusion(representation_channels(c.representation, c.anchors), c.fine_width, c.controller_width)
         self.controller = Controller(c.controller_width, c.controller_depth, c.heads, c.mlp_ratio, c.rope_theta)
@@ -96,7 +104,14 @@ class CNSNet(nn.Module):
         ``teacher * S_true + (1 - teacher) * S`` on the rows of seen patches (S elsewhere), so
         the controller can learn on a perfect matcher first and be handed over to the learned
         one; ``scores`` is that mix, ``log_scores`` the learned S's (what the matching loss
-        trains)."""
+        trains).
+
+        With ``config.refine`` the controller reads instead the refined matches spread
+        bilinearly (a perfect matcher's S at the refined positions), each row weighted by the
+        patch's predicted visibility, both without gradient from the velocity loss (their own
+        losses train them); teacher forcing then mixes every row with the truth (zero rows for
+        unseen patches, as the truth controller learned them). ``scores`` is what the
+        controller read."""
         if current.shape != desired.shape or current.dim() != 4 or current.shape[1] != 3:
             raise ValueError(f"expected two [B, 3, H, W] images of one shape, got {tuple(current.shape)} and {tuple(desired.shape)}")
         B, _, H, W = current.shape
@@ -105,6 +120,7 @@ class CNSNet(nn.Module):
             raise ValueError(f"image size {H} x {W} is not a multiple of the patch {p}")
         grid = (H // p, W // p)
         x = self.normalise(torch.cat([current, desired], dim=0))  # [2B, 3, H, W]
+        refined = vis_logit = None
 
         if self.config.matches_from == "truth":
             # (1-3) a perfect matcher: S from the ground truth (the controller-alone diagnostic).
@@ -119,7 +135,18 @@ class CNSNet(nn.Module):
             f_cur, f_des = self.matcher(feats[:B], feats[B:], grid)  # [B, N, C] each
             # (3) probabilistic matching (fp32).
             S, confidence, log_S = score_matrix(f_cur, f_des, self.config.temperature, return_log=True)  # [B, N, N], [B, N]
-            if teacher > 0.0:
+            if self.config.refine:
+                # (3b) sub-patch refinement and visibility; the controller reads those.
+                fine4 = self.refiner(x)  # [2B, C4, H/4, W/4]
+                refined = self.refiner.refine(fine4[:B], fine4[B:], argmax_centres(S, grid), grid, p)
+                vis_logit = self.visibility(f_cur).squeeze(-1).float()  # [B, N]
+                S_ctrl = true_score_matrix(refined.detach(), grid)[0] * torch.sigmoid(vis_logit.detach()).unsqueeze(-1)
+                if teacher > 0.0:
+                    if match_xy is None:
+                        raise ValueError("teacher > 0 needs the batch's match_xy")
+                    S_ctrl = teacher * true_score_matrix(match_xy.to(x.device), grid)[0] + (1.0 - teacher) * S_ctrl
+                S = S_ctrl
+            elif teacher > 0.0:
                 if match_xy is None:
                     raise ValueError("teacher > 0 needs the batch's match_xy")
                 S_true, seen = true_score_matrix(match_xy.to(x.device), grid)
@@ -133,7 +160,7 @@ class CNSNet(nn.Module):
         fused = self.fusion(rep, fine[:B], fine[B:], coords)  # [B, C', H16, W16]
         # (6) the controller.
         log_norm, direction = self.controller(fused)
-        return ServoOutput(log_norm, direction, S, confidence, grid, log_S)
+        return ServoOutput(log_norm, direction, S, confidence, grid, log_S, refined, vis_logit)
 
     def trainable_parameters(self):
         return [p for p in self.parameters() if p.requires_grad]
