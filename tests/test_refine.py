@@ -10,46 +10,43 @@ from cnstrain.model import CNSNet
 from cnstrain.model.config import ModelConfig
 from cnstrain.model.matching import true_score_matrix
 from cnstrain.model.network import ServoOutput
-from cnstrain.model.refine import FINE_STRIDE, FineMatcher
+from cnstrain.model.refine import FineMatcher, argmax_centres, local_expectation
 
 
-def centres(grid):
-    H, W = grid
-    ys, xs = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
-    return torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=-1).float() + 0.5
+def test_crops_are_the_pixels_around_a_point_on_a_pixel_corner():
+    torch.manual_seed(0)
+    img = torch.randn(2, 3, 64, 64)
+    m = FineMatcher(width=16, crop=8)
+    xy = torch.tensor([[[1.0, 2.0], [2.5, 0.75]], [[3.0, 3.0], [0.25, 3.75]]])  # patch units of a 4 x 4 grid
+    got = m.crops(img, xy, (4, 4))
+    for b in range(2):
+        for n in range(2):
+            x, y = (xy[b, n] * 16).long().tolist()
+            want = torch.zeros(3, 8, 8)  # zeros outside the image
+            y0, x0 = y - 4, x - 4
+            ys, xs = slice(max(y0, 0), min(y0 + 8, 64)), slice(max(x0, 0), min(x0 + 8, 64))
+            want[:, ys.start - y0:ys.stop - y0, xs.start - x0:xs.stop - x0] = img[b, :, ys, xs]
+            assert torch.allclose(got[b, n], want, atol=1e-5)
 
 
-def positional_code(cells: int, shift=(0, 0), scale: float = 30.0) -> torch.Tensor:
-    """[1, 12, cells, cells] features cos/sin(w (c - shift)) along x and y at three low
-    frequencies: the dot product of the codes at two points is a sum of cos(w delta), largest
-    exactly where they coincide (no alias within a window), and the same for any pair at the
-    same delta."""
-    c = torch.arange(cells, dtype=torch.float32)
-    cy, cx = torch.meshgrid(c - shift[1], c - shift[0], indexing="ij")
-    chans = [f(w * a) for w in (0.25, 0.4, 0.55) for a in (cx, cy) for f in (torch.cos, torch.sin)]
-    return torch.stack(chans)[None] * scale
+def test_an_untrained_refiner_returns_the_coarse_matches():
+    m = FineMatcher(width=16, crop=16)
+    img = torch.randn(1, 3, 32, 32)
+    coarse = torch.tensor([[[0.5, 0.5], [1.2, 0.7], [0.9, 1.5], [1.5, 1.5]]])
+    assert torch.equal(m(img, img, coarse, (2, 2)), coarse)
 
 
-@pytest.mark.parametrize("shift", [(1, 0), (0, -2), (-3, 1), (4, 4)])
-def test_refine_recovers_a_known_shift_of_the_features(shift):
-    """Desired features = current ones moved by (dx, dy) stride-4 cells: every patch's refined
-    match is its centre plus (dx, dy) / 4 patches, from the patch centre as the coarse match
-    (the window reaches one patch, i.e. 4 cells, each way)."""
-    grid, patch = (4, 4), 16
-    m = FineMatcher(width=16, radius=4)
-    cells = grid[0] * patch // FINE_STRIDE
-    refined = m.refine(positional_code(cells), positional_code(cells, shift), centres(grid)[None], grid, patch)[0]
-    want = centres(grid) + torch.tensor(shift, dtype=torch.float32) * FINE_STRIDE / patch
-    inside = ((want > 0.25) & (want < torch.tensor([grid[1], grid[0]]) - 0.25)).all(-1)
-    assert inside.sum() >= 4
-    assert torch.allclose(refined[inside], want[inside], atol=1e-4)
-
-
-def test_window_lattice_spans_one_patch_each_way():
-    o = FineMatcher(radius=4).offsets(16)
-    assert o.shape == (81, 2)
-    assert o.min() == -1.0 and o.max() == 1.0
-    assert torch.allclose(o[1] - o[0], torch.tensor([0.25, 0.0]))
+def test_local_expectation_is_the_mean_of_the_centres_near_the_argmax():
+    grid = (3, 3)
+    S = torch.zeros(1, 1, 9)
+    S[0, 0, 4], S[0, 0, 5], S[0, 0, 0], S[0, 0, 2] = 0.5, 0.3, 0.1, 0.1  # argmax: centre patch (1.5, 1.5)
+    got = local_expectation(S, grid)[0, 0]
+    # All four are within one patch of (1.5, 1.5): 0.5 (1.5,1.5) + 0.3 (2.5,1.5) + 0.1 (0.5,0.5) + 0.1 (2.5,0.5).
+    assert torch.allclose(got, torch.tensor([1.5 * 0.5 + 2.5 * 0.3 + 0.05 + 0.25, 0.75 + 0.45 + 0.05 + 0.05]))
+    S2 = torch.zeros(1, 1, 9)
+    S2[0, 0, 0], S2[0, 0, 8] = 0.6, 0.4  # the far one is out of the 3 x 3 window
+    assert torch.allclose(local_expectation(S2, grid)[0, 0], torch.tensor([0.5, 0.5]))
+    assert torch.allclose(argmax_centres(S2, grid)[0, 0], torch.tensor([0.5, 0.5]))
 
 
 def output(S_logits, refined, vis_logit, grid):
@@ -83,7 +80,7 @@ def test_the_controller_reads_the_refined_matches_weighted_by_visibility():
     the refined positions times sigmoid(visibility); with full teacher forcing it is the truth."""
     torch.manual_seed(0)
     net = CNSNet(ModelConfig(image_size=32, width=32, depth=1, heads=2, matching_layers=("self", "cross"), fine_width=8,
-                             controller_width=32, controller_depth=1, anchors=2, refine=True, refine_width=8)).eval()
+                             controller_width=32, controller_depth=1, anchors=2, refine=True, refine_width=8, refine_crop=16)).eval()
     img = torch.randint(0, 255, (1, 3, 32, 32), dtype=torch.uint8)
     truth = torch.tensor([[[0.7, 0.5], [1.5, 0.6], [float("nan")] * 2, [1.2, 1.4]]])
     with torch.no_grad():

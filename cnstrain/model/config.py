@@ -90,16 +90,16 @@ class ModelConfig:
     "truth" policy reads depth and poses (privileged) in closed loop."""
 
     refine: bool = optional_key(False)
-    """Refine each coarse match below the patch (cnstrain.model.refine: stride-4 features,
-    a window of one patch around the coarse match) and condition the controller on the refined
-    matches, each row weighted by a predicted visibility, instead of on S itself. Trained by
+    """Refine each coarse match below the patch (cnstrain.model.refine: a small CNN regresses
+    the offset from a pair of pixel crops) and condition the controller on the refined matches,
+    each row weighted by a predicted visibility, instead of on S itself. Trained by
     ``loss.refine`` and ``loss.visibility``."""
 
     refine_width: int = optional_key(32)
-    """Channels of the refiner's stride-4 features."""
+    """Channel width of the refiner's CNN (its layers have width / 2, width, 2 width, 2 width)."""
 
-    refine_radius: int = optional_key(4)
-    """Half-size of the refinement window in stride-4 cells (4: one patch each way)."""
+    refine_crop: int = optional_key(40)
+    """Side in pixels (at the network's resolution) of the two crops the refiner compares."""
 
     def __post_init__(self):
         if self.matches_from not in MATCH_SOURCES:
@@ -112,7 +112,7 @@ class ModelConfig:
 
         for name in ("image_size", "patch", "width", "depth", "heads", "anchors", "fine_width",
                      "controller_width", "controller_depth", "pretrained_depth", "refine_width",
-                     "refine_radius"):
+                     "refine_crop"):
             positive_int(name)
         for name in ("mlp_ratio", "temperature", "rope_theta"):
             v = getattr(self, name)

@@ -17,7 +17,7 @@ from .config import ModelConfig
 from .controller import Controller
 from .fine import FineCNN, Fusion
 from .matching import MatchingTransformer, score_matrix, true_score_matrix
-from .refine import FineMatcher, argmax_centres
+from .refine import FineMatcher, local_expectation
 from .pretrained import PretrainedBackbone, TimmViTB16, load_timm_vit_b16
 from .representation import representation_channels, representation_M, representation_P, representation_S
 from .rope import patch_positions
@@ -67,7 +67,7 @@ class CNSNet(nn.Module):
         self.register_buffer("std", torch.tensor(self.backbone.std).view(1, 3, 1, 1), persistent=False)
         self.matcher = MatchingTransformer(c.width, c.heads, c.matching_layers, c.mlp_ratio, c.rope_theta)
         if c.refine:
-            self.refiner = FineMatcher(c.refine_width, c.refine_radius)
+            self.refiner = FineMatcher(c.refine_width, c.refine_crop)
             self.visibility = nn.Linear(c.width, 1)
         self.fine = FineCNN(c.fine_width)
         self.fusion = Fusion(representation_channels(c.representation, c.anchors), c.fine_width, c.controller_width)
@@ -137,8 +137,7 @@ class CNSNet(nn.Module):
             S, confidence, log_S = score_matrix(f_cur, f_des, self.config.temperature, return_log=True)  # [B, N, N], [B, N]
             if self.config.refine:
                 # (3b) sub-patch refinement and visibility; the controller reads those.
-                fine4 = self.refiner(x)  # [2B, C4, H/4, W/4]
-                refined = self.refiner.refine(fine4[:B], fine4[B:], argmax_centres(S, grid), grid, p)
+                refined = self.refiner(x[:B], x[B:], local_expectation(S, grid), grid)
                 vis_logit = self.visibility(f_cur).squeeze(-1).float()  # [B, N]
                 S_ctrl = true_score_matrix(refined.detach(), grid)[0] * torch.sigmoid(vis_logit.detach()).unsqueeze(-1)
                 if teacher > 0.0:

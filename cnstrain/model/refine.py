@@ -1,24 +1,22 @@
-"""Sub-patch refinement of the coarse matches (the fine level of detector-free matchers).
+"""Sub-patch refinement of the coarse matches.
 
 The score matrix places each current patch's match on the 16-pixel patch grid; the controller
 needs more (docs/results.md: on exact matches it servoes 20/20, on the nearest patch centre
-6/20). The refiner looks again at stride-4 features of both images:
+6/20). The refiner looks again at the pixels: for current patch i it cuts a crop of the current
+image around the patch centre and one of the desired image around the coarse match c_i (the
+expectation of S over the 3 x 3 patches around its argmax), stacks them (early fusion, as
+patch-alignment networks do) and regresses the offset d_i from c_i to the true landing point:
 
-    query   q_i   = current fine features at the centre of current patch i   (bilinear)
-    window  k_io  = desired fine features at c_i + o, o on a (2r+1)^2 lattice of spacing
-                    1/4 patch around the coarse match c_i (the centre of argmax_k S[i, k])
-    refined x_i   = c_i + sum_o softmax_o(q_i . k_io / sqrt(C)) o
+    refined x_i = c_i + d_i(crop_cur(i), crop_des(c_i))       (desired patch units)
 
-so a match that the coarse level puts within r/4 patches of the truth (r = 4: one patch, what
-``val_match_acc`` counts) can be moved onto it. Positions are in desired patch units, as the
-ground truth ``match_xy`` (cnsdata.geometry.correspondence), and the refined matches feed the
-controller as the bilinear score matrix a perfect matcher would give (matching.true_score_matrix),
-each row weighted by the predicted visibility of its patch.
+Positions are in desired patch units, as the ground truth ``match_xy``
+(cnsdata.geometry.correspondence), and the refined matches feed the controller as the bilinear
+score matrix a perfect matcher would give (matching.true_score_matrix), each row weighted by the
+predicted visibility of its patch. (A first design correlated stride-4 features in a one-patch
+window, LoFTR's fine level: after 600 steps its error was no lower than the 3 x 3 expectation's.)
 """
 
 from __future__ import annotations
-
-import math
 
 import torch
 import torch.nn.functional as F
@@ -26,52 +24,56 @@ from torch import nn
 
 from .fine import _conv
 
-FINE_STRIDE = 4
-"""Pixels per cell of the refiner's feature map."""
-
 
 class FineMatcher(nn.Module):
-    """Stride-4 features [B, width, H/4, W/4] of a normalised image, and the refinement of
-    coarse matches from them (:meth:`refine`)."""
+    """Regresses the sub-patch offset of each coarse match from two ``crop`` x ``crop`` pixel
+    crops (current around the patch centre, desired around the coarse match) stacked to six
+    channels: four stride-2 convolutions, then two linear layers. The last layer starts at
+    zero, so an untrained refiner returns the coarse matches."""
 
-    def __init__(self, width: int = 32, radius: int = 4):
+    def __init__(self, width: int = 32, crop: int = 40):
         super().__init__()
-        self.radius = radius
-        w1 = max(width // 2, 8)
-        # Receptive field 23 px: enough to tell apart the points of a one-patch window.
-        self.net = nn.Sequential(_conv(3, w1, 2), _conv(w1, width, 2), _conv(width, width, 1), _conv(width, width, 1),
-                                 nn.Conv2d(width, width, 1))
+        self.crop = crop
+        c1, c2, c3 = max(width // 2, 8), width, 2 * width
+        side = crop
+        for _ in range(4):
+            side = (side + 1) // 2
+        head = nn.Linear(64, 2)
+        nn.init.zeros_(head.weight)
+        nn.init.zeros_(head.bias)
+        self.net = nn.Sequential(_conv(6, c1, 2), _conv(c1, c2, 2), _conv(c2, c3, 2), _conv(c3, c3, 2), nn.Flatten(),
+                                 nn.Linear(c3 * side * side, 64), nn.GELU(), head)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)
+    def crops(self, img: torch.Tensor, xy: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+        """img [B, 3, H, W], xy [B, N, 2] (patch units of ``grid``) -> [B, N, 3, crop, crop]:
+        bilinear samples at 1-pixel spacing centred on each point (zeros outside the image);
+        at a point on a pixel corner they are exactly the pixels around it."""
+        B, C, H, W = img.shape
+        N, c = xy.shape[1], self.crop
+        k = torch.arange(c, device=img.device, dtype=torch.float32) - (c - 1) / 2.0  # pixel offsets
+        px = xy.float() * torch.tensor([W / grid[1], H / grid[0]], device=img.device)  # [B, N, 2] pixels
+        gx = px[..., 0, None, None] + k.view(1, 1, 1, c)  # [B, N, 1, c]
+        gy = px[..., 1, None, None] + k.view(1, 1, c, 1)  # [B, N, c, 1]
+        g = torch.stack([(2 * gx / W - 1).expand(B, N, c, c), (2 * gy / H - 1).expand(B, N, c, c)], dim=-1)
+        out = F.grid_sample(img.float(), g.reshape(B, N * c, c, 2), align_corners=False)  # [B, C, N c, c]
+        return out.view(B, C, N, c, c).permute(0, 2, 1, 3, 4)
 
-    def offsets(self, patch: int, device=None) -> torch.Tensor:
-        """The window lattice o [(2r+1)^2, 2] in patch units (x, y), row-major over (y, x)."""
-        step = FINE_STRIDE / patch
-        r = torch.arange(-self.radius, self.radius + 1, device=device, dtype=torch.float32) * step
-        oy, ox = torch.meshgrid(r, r, indexing="ij")
-        return torch.stack([ox.reshape(-1), oy.reshape(-1)], dim=-1)
+    def forward(self, cur: torch.Tensor, des: torch.Tensor, coarse_xy: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+        """cur, des: normalised images [B, 3, H, W]; coarse_xy [B, N, 2] (desired patch units,
+        no gradient taken) -> refined matches [B, N, 2], differentiable in the refiner's weights."""
+        B, N = coarse_xy.shape[:2]
+        coarse = coarse_xy.detach().float()
+        with torch.no_grad():
+            pair = torch.cat([self.crops(cur, patch_centres(grid, cur.device).expand(B, -1, -1), grid),
+                              self.crops(des, coarse, grid)], dim=2)  # [B, N, 6, c, c]
+        d = self.net(pair.reshape(B * N, *pair.shape[2:]))
+        return coarse + d.view(B, N, 2).float()
 
-    def refine(self, fine_cur: torch.Tensor, fine_des: torch.Tensor, coarse_xy: torch.Tensor, grid: tuple[int, int],
-               patch: int) -> torch.Tensor:
-        """fine_cur, fine_des [B, C, H/4, W/4]; coarse_xy [B, N, 2] (desired patch units, no
-        gradient needed) -> refined matches [B, N, 2] (desired patch units), differentiable in
-        the features. Window points outside the image read zeros (grid_sample's padding)."""
-        H16, W16 = grid
-        B, C = fine_cur.shape[:2]
-        with torch.autocast(device_type=fine_cur.device.type, enabled=False):
-            fc, fd = fine_cur.float(), fine_des.float()
-            # Patch units -> grid_sample's [-1, 1] (align_corners=False: -1 is the image's left edge).
-            scale = torch.tensor([2.0 / W16, 2.0 / H16], device=fc.device)
-            ys, xs = torch.meshgrid(torch.arange(H16, device=fc.device), torch.arange(W16, device=fc.device), indexing="ij")
-            centres = torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=-1).float() + 0.5  # [N, 2]
-            q = F.grid_sample(fc, (centres * scale - 1).view(1, 1, -1, 2).expand(B, -1, -1, -1), align_corners=False)
-            q = q.view(B, C, -1).transpose(1, 2)  # [B, N, C]
-            o = self.offsets(patch, fc.device)  # [M, 2]
-            pts = coarse_xy.detach().float().unsqueeze(2) + o  # [B, N, M, 2]
-            k = F.grid_sample(fd, pts * scale - 1, align_corners=False)  # [B, C, N, M]
-            logits = torch.einsum("bnc,bcnm->bnm", q, k) / math.sqrt(C)
-            return coarse_xy.detach().float() + torch.softmax(logits, dim=-1) @ o
+
+def patch_centres(grid: tuple[int, int], device=None) -> torch.Tensor:
+    """Centres (x, y) of the patches in patch units, row-major, [1, N, 2]."""
+    ys, xs = torch.meshgrid(torch.arange(grid[0], device=device), torch.arange(grid[1], device=device), indexing="ij")
+    return (torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=-1).float() + 0.5)[None]
 
 
 def argmax_centres(S: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
@@ -79,3 +81,14 @@ def argmax_centres(S: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
     W16 = grid[1]
     best = S.argmax(dim=-1)
     return torch.stack([(best % W16).float() + 0.5, (best // W16).float() + 0.5], dim=-1)
+
+
+def local_expectation(S: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+    """The S-weighted mean of the patch centres within one patch (3 x 3) of each row's argmax,
+    [B, N, 2] in patch units: the coarse match with what sub-patch position S holds."""
+    H, W = grid
+    c = argmax_centres(S, grid)  # [B, N, 2]
+    xy = patch_centres(grid, S.device)[0]  # [N_d, 2]
+    near = ((xy[None, None] - c[:, :, None]).abs() <= 1.0).all(dim=-1)  # [B, N, N_d]
+    w = S.float() * near
+    return (w @ xy) / w.sum(dim=-1, keepdim=True).clamp_min(1e-12)
