@@ -103,6 +103,39 @@ class LoaderConfig:
         if self.matches is not None and (len(self.matches) != 2 or min(self.matches) < 1):
             raise ValueError(f"loader.matches must be a patch grid (H16, W16), got {self.matches}")
 
+    @classmethod
+    def from_recipe(cls, recipe) -> "LoaderConfig":
+        """The loader configuration of a training recipe (:class:`cnstrain.recipe.TrainRecipe`):
+        the one path from ``[data]`` / ``[train]`` / ``[model]`` to the loader, used by
+        ``cnstrain fit`` and ``cnstrain val``.
+
+        - ``datasets``: the ``[[data.sources]]`` paths, in order;
+        - ``weights``: their ``weight`` s, or None with a single source (one source takes the
+          whole epoch whatever its weight: every sample once);
+        - ``epoch_samples``: ``data.epoch_samples``, 0 meaning None (the sources' size);
+        - ``batch_size`` and ``seed``: ``train.batch_size`` (per rank) and ``train.seed``;
+        - ``image_size``: ``model.image_size`` square;
+        - ``augment``: the default :class:`AugmentConfig` when ``data.augment``, else None;
+        - ``skip_corrupt``: ``data.skip_corrupt``;
+        - ``matches``: the model's patch grid when the recipe needs ground-truth matches
+          (:attr:`~cnstrain.recipe.TrainRecipe.matches`), else None.
+
+        Everything else keeps the dataclass defaults (shuffled, CRCs checked, last batch kept);
+        validation reads :meth:`for_validation` of the result."""
+        d, m = recipe.data, recipe.model
+        weights = tuple(s.weight for s in d.sources)
+        return cls(
+            datasets=tuple(s.path for s in d.sources),
+            weights=None if len(weights) == 1 else weights,
+            epoch_samples=d.epoch_samples or None,
+            batch_size=recipe.train.batch_size,
+            image_size=(m.image_size, m.image_size),
+            seed=recipe.train.seed,
+            augment=AugmentConfig() if d.augment else None,
+            skip_corrupt=d.skip_corrupt,
+            matches=(m.image_size // m.patch,) * 2 if recipe.matches else None,
+        )
+
     def for_validation(self) -> "LoaderConfig":
         """The same data in file order, without augmentation."""
         return dataclasses.replace(self, shuffle=False, augment=None)

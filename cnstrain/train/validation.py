@@ -1,0 +1,88 @@
+"""The loss of a recipe, and the validation measurement ``cnstrain fit`` logs and
+``cnstrain val`` prints."""
+
+from __future__ import annotations
+
+import torch
+
+from ..losses import match_accuracy, matching_loss, refine_errors, refine_loss, servo_loss, visibility_loss
+from ..recipe import TrainRecipe
+from .distributed import autocast_for
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    """The batch with its tensors on ``device`` (non-blocking copies)."""
+    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+
+
+def recipe_loss(out, batch: dict, recipe: TrainRecipe) -> tuple[torch.Tensor, dict]:
+    """The recipe's weighted loss of one batch and its terms (detached floats are the caller's):
+    (total, {"loss_norm", "loss_dir"[, "loss_match"][, "loss_refine", "loss_vis"]})."""
+    w = recipe.loss
+    total, ln, ld = servo_loss(out, batch["label"], w.norm, w.direction)
+    terms = {"loss_norm": ln, "loss_dir": ld}
+    if "match_xy" in batch and out.log_scores is not None:
+        terms["loss_match"] = matching_loss(out, batch["match_xy"], w.matching_target)
+        if out.refined_xy is not None:
+            terms["loss_refine"] = refine_loss(out, batch["match_xy"])
+            terms["loss_vis"] = visibility_loss(out, batch["match_xy"])
+        for key, weight in (("loss_match", w.matching), ("loss_refine", w.refine), ("loss_vis", w.visibility)):
+            if key in terms and weight > 0:
+                total = total + weight * terms[key]
+    return total, terms
+
+
+@torch.no_grad()
+def validation_loss(model, loader_factory, recipe: TrainRecipe, device) -> dict | None:
+    """Validation on the first ``val_batches`` batches of the val split: ``val_loss`` (the
+    velocity terms with the recipe's weights, comparable across matching weights),
+    ``val_loss_norm``, ``val_loss_dir``, and with ground-truth matches ``val_loss_match`` and
+    ``val_match_acc`` (share of seen patches matched within one patch); with a refiner also
+    ``val_loss_refine``, ``val_loss_vis``, ``val_refine_px`` / ``val_refine_px_median`` (end-point
+    error in model pixels of the refined matches in reach) and ``val_vis_acc``.
+
+    ``loader_factory()`` gives a fresh iterator over val batches, or None without val samples
+    (:meth:`~cnstrain.train.streams.Streams.val_iter`); None is returned then, and when the
+    iterator is empty. The model is evaluated in eval mode and left in train mode."""
+    it = loader_factory()
+    if it is None:
+        return None
+    model.eval()
+    sums, n, hits, seen = {}, 0, 0.0, 0
+    errors, vis_hits, vis_n = [], 0, 0
+    w = recipe.loss
+    with autocast_for(recipe, device):
+        for i, batch in enumerate(it):
+            if i >= recipe.train.val_batches:
+                break
+            b = to_device(batch, device)
+            out = model(b["current"], b["desired"], b.get("match_xy"))
+            _total, terms = recipe_loss(out, b, recipe)
+            k = b["label"].shape[0]
+            row = {"val_loss": w.norm * float(terms["loss_norm"]) + w.direction * float(terms["loss_dir"]),
+                   **{"val_" + key: float(v) for key, v in terms.items()}}
+            for key, v in row.items():
+                sums[key] = sums.get(key, 0.0) + v * k
+            n += k
+            if "match_xy" in b:
+                acc, m = match_accuracy(out, b["match_xy"])
+                if m:
+                    hits, seen = hits + acc * m, seen + m
+                if out.refined_xy is not None:
+                    errors.append(refine_errors(out, b["match_xy"]).cpu())
+                    truth = torch.isfinite(b["match_xy"]).all(dim=-1)
+                    vis_hits += int(((out.visibility_logit > 0) == truth).sum())
+                    vis_n += truth.numel()
+    model.train()
+    if not n:
+        return None
+    result = {k: v / n for k, v in sums.items()}
+    if seen:
+        result["val_match_acc"] = hits / seen
+    if errors and sum(e.numel() for e in errors):
+        px = torch.cat(errors) * recipe.model.patch
+        result["val_refine_px"] = float(px.mean())
+        result["val_refine_px_median"] = float(px.median())
+    if vis_n:
+        result["val_vis_acc"] = vis_hits / vis_n
+    return result
