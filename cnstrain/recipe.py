@@ -197,7 +197,11 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class DaggerConfig:
-    """Collector processes started beside the trainer (the paper's second sampling process)."""
+    """Collector processes started beside the trainer (the paper's second sampling process):
+    whether, and the ``cnstrain dagger`` command line they run
+    (:func:`cnstrain.train.collectors.collector_command`). How they roll out (beta schedule,
+    episode length, gain, thresholds) is the ``[dagger]`` table of the data recipe named here,
+    :class:`cnsdata.dagger.DaggerSettings`; the two tables share no field."""
 
     enabled: bool = False
     out: str = ""
