@@ -16,8 +16,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from cnsdata.generate import generate
-from cnsdata.recipe import load_data_recipe
+from cnsdata.dataset.generate import generate
+from cnsdata.dataset.recipe import load_data_recipe
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -33,7 +33,7 @@ def run(px: int, workers: int, shards: int, per_shard: int, per_scene: int, tmp:
     import contextlib
     import io
 
-    from cnsdata.generate import ShardStats
+    from cnsdata.dataset.generate import ShardStats
 
     stats = ShardStats()
     t = time.perf_counter()

@@ -54,8 +54,8 @@ def build(root: Path, px: int) -> Path:
     out = root / f"ds{px}"
     if (out / "dataset.json").exists():
         return out
-    from cnsdata.generate import generate
-    from cnsdata.recipe import load_data_recipe
+    from cnsdata.dataset.generate import generate
+    from cnsdata.dataset.recipe import load_data_recipe
 
     overrides = {"camera": {"width": px, "height": px}, "output": {"num_shards": 10, "samples_per_shard": 32, "samples_per_scene": 4}}
     generate(load_data_recipe(REPO / "recipes/data/tiny.toml", overrides), out, progress=False)
@@ -66,8 +66,8 @@ def raw_samples(ds: Path):
     """(record, current bytes, desired bytes) per sample, per shard, in file order."""
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
-    from cnsdata.manifest import read_manifest
-    from cnsdata.shards import iter_raw_groups
+    from cnsdata.dataset.manifest import read_manifest
+    from cnsdata.dataset.shards import iter_raw_groups
 
     shards = []
     for e in read_manifest(ds).shards:

@@ -29,8 +29,8 @@ sys.path.insert(0, str(REPO))
 
 
 def build(root: Path) -> dict[str, Path]:
-    from cnsdata.generate import generate
-    from cnsdata.recipe import load_data_recipe
+    from cnsdata.dataset.generate import generate
+    from cnsdata.dataset.recipe import load_data_recipe
 
     base = {"camera": {"width": 128, "height": 128}, "output": {"codec": "jpeg", "samples_per_scene": 10,
                                                                  "samples_per_shard": 50, "num_shards": 4},
@@ -60,7 +60,7 @@ def matches_alone(path: Path, reps: int = 200) -> float:
     """Microseconds of coarse_matches per sample (depth already decoded)."""
     from cnsdata.geometry import relative_pose
     from cnsdata.geometry.correspondence import coarse_matches
-    from cnsdata.shards import read_shard
+    from cnsdata.dataset.shards import read_shard
 
     s = next(read_shard(sorted((path / "shards").glob("*.mcap"))[0], decode_images=False))
     T = relative_pose(s.T_world_des, s.T_world_cur)

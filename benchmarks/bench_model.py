@@ -125,7 +125,7 @@ def random_images(B, size, device, seed):
 
 def bench_network(device, repeats, amp):
     from cnsdata.geometry import Intrinsics
-    from cnsdata.policy import Observation
+    from cnsdata.control.policy import Observation
     from cnstrain.policy import NeuralPolicy
 
     dtype = "bf16 autocast" if amp else "fp32"

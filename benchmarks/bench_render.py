@@ -18,9 +18,9 @@ import time
 import numpy as np
 
 from cnsdata.geometry import Intrinsics
-from cnsdata.render import Renderer
-from cnsdata.sampling import PoseConfig, hemisphere_pose_pair, sample_visible_pair
-from cnsdata.scene import SceneConfig, assemble_scene
+from cnsdata.sim.render import Renderer
+from cnsdata.sim.sampling import PoseConfig, hemisphere_pose_pair, sample_visible_pair
+from cnsdata.sim.scene import SceneConfig, assemble_scene
 
 
 def bench(size: int, n_scenes: int, engine: str, seed: int) -> dict:

@@ -12,9 +12,9 @@ import platform
 import time
 from pathlib import Path
 
-from cnsdata.generate import generate
-from cnsdata.recipe import load_data_recipe
-from cnsdata.validate import validate
+from cnsdata.dataset.generate import generate
+from cnsdata.dataset.recipe import load_data_recipe
+from cnsdata.dataset.validate import validate
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -14,7 +14,7 @@ exception as a string instead of ending the run; the whole run stops at ``--hard
   software rasteriser such as llvmpipe is reported as such); the exact-pinhole marker check of
   tests/test_render.py under TinyRenderer and under EGL (square and non-square images, off-centre
   principal points, 0.5 px tolerance: it measures the principal-point shift assumed for EGL in
-  ``cnsdata.render.PIXEL_SHIFT``); whether ``Renderer(engine="egl").load_scene`` survives a scene
+  ``cnsdata.sim.render.PIXEL_SHIFT``); whether ``Renderer(engine="egl").load_scene`` survives a scene
   (pybullet 3.2.7's EGL plugin segfaulted on the vertex-array ground quad the renderer used to
   build; it is an OBJ file now).
 - ``render``: ms per frame (rgb + segmentation, as the generator renders, and rgb only) of
@@ -324,7 +324,7 @@ def _flush_c_stdio() -> None:
 
 
 def _marker_spec():
-    from cnsdata.scene import GroundSpec, LightSpec, SceneSpec
+    from cnsdata.sim.scene import GroundSpec, LightSpec, SceneSpec
 
     light = LightSpec((0.3, 0.2, 0.9), (1.0, 1.0, 1.0), 2.0, 0.6, 0.6, 0.2, False)
     return SceneSpec("marker", "train", 1.0, (0.0, 0.0, 0.0), (), GroundSpec(1e-4, (0.5, 0.5, 0.5, 1.0)), light)
@@ -344,9 +344,9 @@ def marker_check(engine: str, markers: int = 5) -> dict:
     a known pixel and depth must be found (segmentation centroid, pixel centres at +0.5) within
     0.5 px of where the pinhole model puts it; the depth at its centre pixel within 0.3 radius of
     the front surface. The scene is the test's: a 0.1 mm ground quad and the markers."""
-    from cnsdata._pybullet import import_pybullet
+    from cnsdata.sim._pybullet import import_pybullet
     from cnsdata.geometry import look_at
-    from cnsdata.render import PIXEL_SHIFT, Renderer
+    from cnsdata.sim.render import PIXEL_SHIFT, Renderer
 
     p = import_pybullet()
     spec = _marker_spec()
@@ -400,7 +400,7 @@ def child_egl_probe(args: dict, result: dict, save) -> None:
         return
     probe.update(plugin_installed=True, plugin_path=spec.origin, stage="loadPlugin")
     save()
-    from cnsdata._pybullet import import_pybullet
+    from cnsdata.sim._pybullet import import_pybullet
 
     p = import_pybullet()
     c = p.connect(p.DIRECT)
@@ -438,7 +438,7 @@ def child_egl_probe(args: dict, result: dict, save) -> None:
 def child_egl_ground(args: dict, result: dict, save) -> None:
     """The project's EGL path as it is: Renderer(engine='egl'), load_scene, render."""
     from cnsdata.geometry import Intrinsics, look_at
-    from cnsdata.render import Renderer
+    from cnsdata.sim.render import Renderer
 
     result["stage"] = "Renderer(engine='egl')"
     save()
@@ -458,11 +458,11 @@ def child_egl_ground(args: dict, result: dict, save) -> None:
 
 def child_scenes(args: dict, result: dict, save) -> None:
     """Render the same scenes and poses with one engine; times and images (npz) per size."""
-    from cnsdata.catalog import load_catalog
+    from cnsdata.sim.catalog import load_catalog
     from cnsdata.geometry import Intrinsics
-    from cnsdata.render import Renderer
-    from cnsdata.sampling import PoseConfig, center_in_view, hemisphere_pose_pair
-    from cnsdata.scene import SceneConfig, assemble_scene
+    from cnsdata.sim.render import Renderer
+    from cnsdata.sim.sampling import PoseConfig, center_in_view, hemisphere_pose_pair
+    from cnsdata.sim.scene import SceneConfig, assemble_scene
 
     engine, seed, n, fresh = args["engine"], args["seed"], args["scenes"], args.get("fresh", False)
     cfg, pcfg = SceneConfig(), PoseConfig()
@@ -516,9 +516,9 @@ def child_scenes(args: dict, result: dict, save) -> None:
 
 def child_datagen(args: dict, result: dict, save) -> None:
     """Build shards with the project's ShardBuilder (what `cnsdata generate` runs in a worker)."""
-    from cnsdata.generate import ShardBuilder
-    from cnsdata.manifest import SHARD_DIR
-    from cnsdata.recipe import load_data_recipe
+    from cnsdata.dataset.generate import ShardBuilder
+    from cnsdata.dataset.manifest import SHARD_DIR
+    from cnsdata.dataset.recipe import load_data_recipe
 
     recipe = load_data_recipe(args["recipe"], args["overrides"])
     out = Path(args["out"])
@@ -1231,7 +1231,7 @@ def section_inference(run: Runner, sec: Section):
     import torch
 
     from cnsdata.geometry import Intrinsics
-    from cnsdata.policy import Observation
+    from cnsdata.control.policy import Observation
 
     plan, r = run.plan, sec.results
     dev = torch.device("cuda" if run.cuda else "cpu")
@@ -1348,8 +1348,8 @@ def _compare_runs(a: Path, b: Path) -> dict:
 
 
 def section_fit(run: Runner, sec: Section):
-    from cnsdata.generate import generate
-    from cnsdata.recipe import load_data_recipe
+    from cnsdata.dataset.generate import generate
+    from cnsdata.dataset.recipe import load_data_recipe
     from cnstrain.checkpoint import complete_checkpoints, step_of
     from cnstrain.train import read_metrics
 
@@ -1426,7 +1426,7 @@ def section_ddp(run: Runner, sec: Section):
 
 
 def section_datagen(run: Runner, sec: Section):
-    from cnsdata.recipe import load_data_recipe
+    from cnsdata.dataset.recipe import load_data_recipe
 
     plan, r = run.plan, sec.results
     workers = plan.datagen_workers or os.cpu_count() or 1

@@ -17,13 +17,13 @@ from .errors import report_user_errors
 
 # (command, module, one-line help), in pipeline order.
 COMMANDS = [
-    ("catalog", "cnsdata.catalog", "ingest mesh folders into catalog manifests, list catalogs"),
-    ("preview", "cnsdata.preview", "render a contact sheet of pairs from a data recipe"),
-    ("generate", "cnsdata.generate", "build a dataset of MCAP shards from a data recipe"),
-    ("validate", "cnsdata.validate", "check a dataset: manifest, shards, images, labels, splits"),
-    ("inspect", "cnsdata.inspect", "summarise a dataset and draw its distributions"),
-    ("export-usd", "cnsdata.usd", "write a dataset scene as USD (meshes, lights, cameras)"),
-    ("dagger", "cnsdata.dagger", "moved to cnstrain dagger (rolling out a policy needs torch)"),
+    ("catalog", "cnsdata.sim.catalog", "ingest mesh folders into catalog manifests, list catalogs"),
+    ("preview", "cnsdata.dataset.preview", "render a contact sheet of pairs from a data recipe"),
+    ("generate", "cnsdata.dataset.generate", "build a dataset of MCAP shards from a data recipe"),
+    ("validate", "cnsdata.dataset.validate", "check a dataset: manifest, shards, images, labels, splits"),
+    ("inspect", "cnsdata.dataset.inspect", "summarise a dataset and draw its distributions"),
+    ("export-usd", "cnsdata.interop.usd", "write a dataset scene as USD (meshes, lights, cameras)"),
+    ("dagger", "cnsdata.dataset.dagger", "moved to cnstrain dagger (rolling out a policy needs torch)"),
 ]
 
 
@@ -58,8 +58,9 @@ def dispatch(prog: str, parser: argparse.ArgumentParser, modules: dict, argv) ->
 
 @report_user_errors("cnsdata")
 def main(argv=None) -> int:
-    from . import __doc__ as description
+    from . import __doc__
 
+    description = __doc__.split("\n\n")[0]  # the package's one-line summary, not its layer rule
     parser, modules = build_parser("cnsdata", __version__, available_commands(), description)
     return dispatch("cnsdata", parser, modules, argv)
 

@@ -1,10 +1,10 @@
 """``cnstrain dagger --run RUN --out DIR``: DAgger shards from rolling out a training run's policy.
 
 The policy half of DAgger (the torch-free half, settings, episode draws, expert labels, shards
-and manifest, is :mod:`cnsdata.dagger`). Each collector worker w runs episodes n = 0, 1, 2, ...
-(drawn by :meth:`cnsdata.dagger.DaggerWorld.start`). At every step the current image is
+and manifest, is :mod:`cnsdata.dataset.dagger`). Each collector worker w runs episodes n = 0, 1, 2, ...
+(drawn by :meth:`cnsdata.dataset.dagger.DaggerWorld.start`). At every step the current image is
 rendered and becomes a sample (both images, K, d*, poses, the expert's normalised label and
-the episode fields); then the camera moves (:class:`cnsdata.servo.ServoCamera`, the
+the episode fields); then the camera moves (:class:`cnsdata.control.servo.ServoCamera`, the
 benchmark's stepper, with ``[dagger]`` gain and dt) by the mix
 ``beta * v_expert + (1 - beta) * v_policy``, except that the expert takes over on abnormal
 poses. Episodes end on convergence, on a blank current image (the camera sees nothing), on a
@@ -24,18 +24,18 @@ from pathlib import Path
 
 import numpy as np
 
-from cnsdata import sampling
-from cnsdata.dagger import DaggerSettings, DaggerWorld, collect_shards, configure_parser, load_dagger_recipe
+from cnsdata.sim import sampling
+from cnsdata.dataset.dagger import DaggerSettings, DaggerWorld, collect_shards, configure_parser, load_dagger_recipe
 from cnsdata.errors import UserError
-from cnsdata.recipe import DataRecipe
-from cnsdata.servo import ServoCamera
+from cnsdata.dataset.recipe import DataRecipe
+from cnsdata.control.servo import ServoCamera
 
 __all__ = ["PolicyRollouts", "collect", "configure_parser", "run"]
 
 
 class PolicyRollouts:
     """One worker's policy half: the run's latest checkpoint acting in a :class:`DaggerWorld`
-    (a :class:`cnsdata.dagger.Rollouts`)."""
+    (a :class:`cnsdata.dataset.dagger.Rollouts`)."""
 
     def __init__(self, run_dir: Path, recipe: DataRecipe, settings: DaggerSettings, worker: int):
         self.run_dir, self.settings = Path(run_dir), settings
@@ -114,7 +114,7 @@ class PolicyRollouts:
 
 def collect(run_dir, out_dir, recipe: DataRecipe, settings: DaggerSettings, worker: int = 0, episodes: int = 0,
             stop_after_s: float = 0.0, quiet: bool = False) -> int:
-    """Worker ``worker``'s loop (:func:`cnsdata.dagger.collect_shards` with this run's
+    """Worker ``worker``'s loop (:func:`cnsdata.dataset.dagger.collect_shards` with this run's
     policy): episodes until ``episodes`` (0: no limit) or ``stop_after_s``. Resumes after the
     shards it already wrote. Returns the samples written."""
     rollouts = PolicyRollouts(Path(run_dir), recipe, settings, worker)
@@ -139,7 +139,7 @@ def run(args) -> int:
     if args.workers == 1:
         total = collect(*jobs[0])
     else:
-        from cnsdata._pybullet import quiet_worker
+        from cnsdata.sim._pybullet import quiet_worker
 
         with mp.get_context("spawn").Pool(args.workers, initializer=quiet_worker) as pool:
             total = sum(pool.map(_collect_star, jobs))

@@ -24,7 +24,7 @@ from cnsdata.fileio import atomic_write_bytes
 
 
 def _data_sources(recipe: dict) -> list[dict]:
-    from cnsdata.manifest import read_manifest
+    from cnsdata.dataset.manifest import read_manifest
 
     out = []
     for src in recipe["data"]["sources"]:

@@ -1,4 +1,4 @@
-"""The neural policy behind :class:`cnsdata.policy.Policy`: images, K, d* -> camera velocity.
+"""The neural policy behind :class:`cnsdata.control.policy.Policy`: images, K, d* -> camera velocity.
 
 One step (paper, sections "Velocity Denormalization" and "Safe Velocity Control"):
 
@@ -30,7 +30,7 @@ from cnsdata.geometry import (
     inverse_pbvs,
     use_hybrid,
 )
-from cnsdata.policy import Observation
+from cnsdata.control.policy import Observation
 
 from .model import CNSNet, load_model
 from .model.rope import patch_positions

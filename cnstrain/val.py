@@ -48,7 +48,7 @@ def constant_baseline(recipe) -> dict:
     import numpy as np
 
     from cnsdata.geometry import sigma_inv
-    from cnsdata.manifest import SHARD_DIR, read_manifest
+    from cnsdata.dataset.manifest import SHARD_DIR, read_manifest
 
     from .data.mcap_read import read_pairs
 

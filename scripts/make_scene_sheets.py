@@ -11,8 +11,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from cnsdata.contact_sheet import contact_sheet
-from cnsdata.preview import MODES, mode_config, pair_caption, render_pairs
+from cnsdata.dataset.contact_sheet import contact_sheet
+from cnsdata.dataset.preview import MODES, mode_config, pair_caption, render_pairs
 
 ROOT = Path(__file__).resolve().parents[1]
 

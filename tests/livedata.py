@@ -2,12 +2,12 @@
 
 import shutil
 
-from cnsdata.manifest import read_manifest, write_manifest
+from cnsdata.dataset.manifest import read_manifest, write_manifest
 
 
 def withhold_last_shard(dataset, dest):
     """Copy ``dataset`` to ``dest`` and unlist its last shard; returns that shard's entry (to
-    add back with cnsdata.manifest.add_shard, as a DAgger collector would)."""
+    add back with cnsdata.dataset.manifest.add_shard, as a DAgger collector would)."""
     shutil.copytree(dataset, dest)
     m = read_manifest(dest)
     late = m.shards[-1]

@@ -5,8 +5,8 @@ from pathlib import Path
 
 import cv2
 
-from cnsdata.generate import generate
-from cnsdata.recipe import load_data_recipe
+from cnsdata.dataset.generate import generate
+from cnsdata.dataset.recipe import load_data_recipe
 from cnstrain.ablate import ablate
 from cnstrain.train import read_metrics
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from cnsdata.catalog import (
+from cnsdata.sim.catalog import (
     SPLITS,
     load_catalog,
     mesh_id_for,
@@ -193,8 +193,8 @@ def test_box_uv_copy_keeps_the_geometry_and_adds_uvs():
 
 
 def test_hull_points_from_the_disk_cache_equal_a_fresh_computation(tmp_path):
-    from cnsdata.catalog import _compute_hull_points, hull_points
-    from cnsdata.textures import cache_dir
+    from cnsdata.sim.catalog import _compute_hull_points, hull_points
+    from cnsdata.sim.textures import cache_dir
 
     mesh = trimesh.creation.icosphere(subdivisions=3)  # 642 hull vertices: subsampled to 256
     path = str(tmp_path / "ball.obj")

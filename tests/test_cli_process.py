@@ -28,7 +28,7 @@ def test_generate_prints_no_pybullet_banner(tmp_path):
 
 
 def test_errors_after_the_import_still_reach_stderr():
-    code = ("import os, sys\nfrom cnsdata._pybullet import connect_direct\nconnect_direct()\n"
+    code = ("import os, sys\nfrom cnsdata.sim._pybullet import connect_direct\nconnect_direct()\n"
             "os.write(2, b'C-level error\\n')\nprint('python error', file=sys.stderr)\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert r.returncode == 0, r.stderr

@@ -110,8 +110,8 @@ def test_every_recipe_command_takes_set(prog, command):
 
 
 def test_every_recipe_loader_applies_sets():
-    from cnsdata.dagger import load_dagger_recipe
-    from cnsdata.recipe import load_data_recipe
+    from cnsdata.dataset.dagger import load_dagger_recipe
+    from cnsdata.dataset.recipe import load_data_recipe
     from cnstrain.ablate import load_ablation
     from cnstrain.evaluate.bench import load_bench_recipe
     from cnstrain.recipe import load_train_recipe

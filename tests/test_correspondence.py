@@ -8,9 +8,9 @@ import torch
 
 from cnsdata.geometry import Intrinsics, look_at, relative_pose
 from cnsdata.geometry.correspondence import coarse_matches, patch_centres, sample_depth, transfer_points
-from cnsdata.render import Renderer
-from cnsdata.scene import GroundSpec, LightSpec, SceneSpec
-from cnsdata.shards import decode_depth, depth_stride_view, _depth_message
+from cnsdata.sim.render import Renderer
+from cnsdata.sim.scene import GroundSpec, LightSpec, SceneSpec
+from cnsdata.dataset.shards import decode_depth, depth_stride_view, _depth_message
 
 LIGHT = LightSpec((0.3, 0.2, 0.9), (1.0, 1.0, 1.0), 2.0, 0.6, 0.6, 0.2, False)
 K = Intrinsics.canonical(128)

@@ -10,11 +10,11 @@ from pathlib import Path
 
 import pytest
 
-from cnsdata.generate import generate
-from cnsdata.manifest import read_manifest
-from cnsdata.recipe import load_data_recipe
-from cnsdata.shards import read_shard
-from cnsdata.validate import validate
+from cnsdata.dataset.generate import generate
+from cnsdata.dataset.manifest import read_manifest
+from cnsdata.dataset.recipe import load_data_recipe
+from cnsdata.dataset.shards import read_shard
+from cnsdata.dataset.validate import validate
 from cnstrain.train import read_metrics
 
 from netconfig import SMALL_NET  # noqa: E402
@@ -101,8 +101,8 @@ def test_killing_the_collector_loses_at_most_its_unfinished_shard(trained):
 def test_an_episode_ends_before_a_blank_current_image(trained, tmp_path, monkeypatch):
     """A camera that sees nothing (against a surface, past the scene) ends the episode: no
     blank image is stored, the episode's steps stay contiguous and validate passes."""
-    import cnsdata.sampling as sampling
-    from cnsdata.dagger import load_dagger_recipe
+    import cnsdata.sim.sampling as sampling
+    from cnsdata.dataset.dagger import load_dagger_recipe
     from cnstrain.dagger import collect
 
     real, seen = sampling.is_blank, []

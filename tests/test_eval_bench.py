@@ -10,7 +10,7 @@ from scipy.stats import binomtest
 
 from cnsdata.errors import UserError
 from cnsdata.geometry import invert_pose
-from cnsdata.sampling import center_in_view
+from cnsdata.sim.sampling import center_in_view
 from cnstrain.evaluate.bench import (BenchCamera, BenchRecipe, build_benchmark, load_bench_recipe, load_benchmark,
                                      manifest_text, read_manifest, write_manifest)
 from cnstrain.evaluate.metrics import summarise, wilson_interval

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from cnsdata.geometry import pose_errors
-from cnsdata.policy import PBVSOracle
-from cnsdata.render import Renderer
+from cnsdata.control.policy import PBVSOracle
+from cnsdata.sim.render import Renderer
 from cnstrain.evaluate.bench import BenchCamera, BenchRecipe, LoopConfig, build_benchmark
 from cnstrain.evaluate.loop import is_success, run_episode
 

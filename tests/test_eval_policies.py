@@ -8,10 +8,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from cnsdata.baselines import FeatureIBVS, FeaturePBVS
+from cnsdata.control.baselines import FeatureIBVS, FeaturePBVS
 from cnsdata.geometry import Intrinsics, hemisphere_pose, invert_pose, make_pose, pbvs_velocity, relative_pose
-from cnsdata.policy import Observation
-from cnsdata.render import Renderer
+from cnsdata.control.policy import Observation
+from cnsdata.sim.render import Renderer
 from cnstrain.evaluate.bench import BenchCamera, BenchRecipe, LoopConfig, build_benchmark
 from cnstrain.evaluate.loop import BenchObservation, run_episode
 from cnstrain.evaluate.oracles import CanonicalOracle

@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 
 from cnsdata.errors import UserError
-from cnsdata.generate import generate
+from cnsdata.dataset.generate import generate
 from cnsdata.geometry import Intrinsics, normalized_label, relative_pose
-from cnsdata.manifest import read_manifest
-from cnsdata.recipe import load_data_recipe
+from cnsdata.dataset.manifest import read_manifest
+from cnsdata.dataset.recipe import load_data_recipe
 from cnsdata.fileio import file_sha256
-from cnsdata.shards import read_shard, read_shard_info
+from cnsdata.dataset.shards import read_shard, read_shard_info
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "recipes/data/tiny.toml"
@@ -147,7 +147,7 @@ def test_ray_engine_gives_the_same_dataset(reference, tmp_path):
 def test_stats_split_the_worker_time(tmp_path):
     """The benchmark's breakdown: scene assembly, loading into the renderer and the render
     calls are disjoint parts of the shard-building time, each counted."""
-    from cnsdata.generate import ShardStats
+    from cnsdata.dataset.generate import ShardStats
 
     stats = ShardStats()
     generate(small_recipe(num_shards=1), tmp_path / "d", progress=False, stats=stats)

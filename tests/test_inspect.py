@@ -8,11 +8,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cnsdata.generate import generate
+from cnsdata.dataset.generate import generate
 from cnsdata.geometry import pose_errors
-from cnsdata.inspect import collect
-from cnsdata.recipe import load_data_recipe
-from cnsdata.shards import read_shard
+from cnsdata.dataset.inspect import collect
+from cnsdata.dataset.recipe import load_data_recipe
+from cnsdata.dataset.shards import read_shard
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -6,9 +6,9 @@ import shutil
 import pytest
 
 from cnsdata.errors import ShardError
-from cnsdata.generate import generate
-from cnsdata.recipe import load_data_recipe
-from cnsdata.shards import read_shard
+from cnsdata.dataset.generate import generate
+from cnsdata.dataset.recipe import load_data_recipe
+from cnsdata.dataset.shards import read_shard
 from cnstrain.data import LoaderConfig, ShardStream, StreamLoader
 
 
@@ -62,8 +62,8 @@ def undecodable(tmp_path_factory):
     import numpy as np
 
     from cnsdata.geometry import Intrinsics
-    from cnsdata.manifest import Manifest, ShardEntry, add_shard
-    from cnsdata.shards import Sample, ShardWriter, encode_image
+    from cnsdata.dataset.manifest import Manifest, ShardEntry, add_shard
+    from cnsdata.dataset.shards import Sample, ShardWriter, encode_image
 
     root = tmp_path_factory.mktemp("loader-undecodable") / "ds"
     K = Intrinsics.canonical(16)

@@ -10,14 +10,14 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 from livedata import withhold_last_shard
-from cnsdata.generate import generate
-from cnsdata.manifest import add_shard, read_manifest
-from cnsdata.recipe import load_data_recipe
-from cnsdata.shards import read_shard
+from cnsdata.dataset.generate import generate
+from cnsdata.dataset.manifest import add_shard, read_manifest
+from cnsdata.dataset.recipe import load_data_recipe
+from cnsdata.dataset.shards import read_shard
 
 
 def _rank(rank, root, init, out, late):
-    from cnsdata.manifest import ShardEntry
+    from cnsdata.dataset.manifest import ShardEntry
     from cnstrain.data import LoaderConfig, ShardStream, StreamLoader
 
     dist.init_process_group("gloo", init_method=init, rank=rank, world_size=2)

@@ -1,4 +1,4 @@
-"""The loader's lean MCAP reader agrees with the mcap library's reading (cnsdata.shards), and a
+"""The loader's lean MCAP reader agrees with the mcap library's reading (cnsdata.dataset.shards), and a
 damaged file is either an error naming it or, where the damage misses the data, the same
 samples: never different ones."""
 
@@ -7,7 +7,7 @@ import pytest
 
 from cnsdata.errors import ShardError
 from cnsdata.geometry import Intrinsics
-from cnsdata.shards import Sample, ShardWriter, encode_image, iter_raw_groups
+from cnsdata.dataset.shards import Sample, ShardWriter, encode_image, iter_raw_groups
 from cnstrain.data.mcap_read import read_pairs
 
 

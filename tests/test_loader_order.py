@@ -5,9 +5,9 @@ import cv2
 import numpy as np
 import pytest
 
-from cnsdata.generate import generate
-from cnsdata.recipe import load_data_recipe
-from cnsdata.shards import read_shard
+from cnsdata.dataset.generate import generate
+from cnsdata.dataset.recipe import load_data_recipe
+from cnsdata.dataset.shards import read_shard
 from cnstrain.data import LoaderConfig, ShardStream, StreamLoader
 from cnstrain.data.order import apportion, slot_blocks
 

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from cnsdata.geometry import Intrinsics
-from cnsdata.manifest import Manifest, ShardEntry, add_shard
-from cnsdata.shards import Sample, ShardWriter, encode_image
+from cnsdata.dataset.manifest import Manifest, ShardEntry, add_shard
+from cnsdata.dataset.shards import Sample, ShardWriter, encode_image
 from cnstrain.data import AugmentConfig, LoaderConfig, ShardStream, StreamLoader
 from cnstrain.data.augment import augment_image, sample_rng
 

@@ -11,10 +11,10 @@ import pytest
 import torch
 
 from livedata import withhold_last_shard
-from cnsdata.generate import generate
-from cnsdata.manifest import add_shard, read_manifest, write_manifest
-from cnsdata.recipe import load_data_recipe
-from cnsdata.shards import read_shard
+from cnsdata.dataset.generate import generate
+from cnsdata.dataset.manifest import add_shard, read_manifest, write_manifest
+from cnsdata.dataset.recipe import load_data_recipe
+from cnsdata.dataset.shards import read_shard
 from cnstrain.data import AugmentConfig, LoaderConfig, ShardStream, StreamLoader
 
 

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from cnsdata.generate import generate
-from cnsdata.recipe import load_data_recipe
+from cnsdata.dataset.generate import generate
+from cnsdata.dataset.recipe import load_data_recipe
 from cnstrain.data import LoaderConfig, ShardStream, StreamLoader
 from cnstrain.data.ring import SLOTS, BufferRing, WorkerBuffers
 

@@ -9,7 +9,7 @@ import torch
 import cnstrain.policy as policy_module
 from cnsdata.errors import UserError
 from cnsdata.geometry import Intrinsics, denormalize_velocity, hybrid_velocity, inverse_pbvs
-from cnsdata.policy import Observation, Policy
+from cnsdata.control.policy import Observation, Policy
 from cnstrain.model import CNSNet, ModelConfig, save_model
 from cnstrain.policy import NeuralPolicy
 

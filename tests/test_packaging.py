@@ -72,6 +72,60 @@ def test_no_cnsdata_source_imports_torch_or_cnstrain_even_inside_a_function():
     assert not found, found
 
 
+LAYERS = {"base": 0, "geometry": 1, "sim": 2, "control": 2, "dataset": 3, "interop": 4, "cli": 5}
+"""cnsdata's layers (its __init__ docstring states the rule): a module imports only from its own
+layer and lower ones; sim and control share a rank and never import each other."""
+
+BASE = {"__init__", "__version__", "__doc__", "errors", "fileio", "config", "png"}
+TEMPORARY_ALIASES = {"cnsdata.dagger"}
+"""Top-level aliases of moved modules kept for code being changed elsewhere (train.py)."""
+
+
+def _layer(module: str) -> str:
+    parts = module.split(".")
+    if len(parts) == 1 or parts[1] in BASE:
+        return "base"
+    if parts[1] in ("cli", "__main__"):
+        return "cli"
+    assert parts[1] in LAYERS, f"{module}: a module outside every layer"
+    return parts[1]
+
+
+def test_cnsdata_layers_import_downwards_only():
+    bad = []
+    for path in sorted((ROOT / "cnsdata").rglob("*.py")):
+        rel = path.relative_to(ROOT).with_suffix("")
+        module = ".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts)
+        if module in TEMPORARY_ALIASES:
+            continue
+        package = ".".join(rel.parts[:-1])
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.ImportFrom) and node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                targets = [".".join(base + ([node.module] if node.module else []))]
+                if not node.module:  # from . import x: x may be a module
+                    targets = [f"{targets[0]}.{a.name}" for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                targets = [node.module or ""]
+            elif isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            else:
+                continue
+            for target in targets:
+                if target.split(".")[0] != "cnsdata":
+                    continue
+                me, it = _layer(module), _layer(target)
+                if LAYERS[it] > LAYERS[me] or (LAYERS[it] == LAYERS[me] and it != me and me != "base"):
+                    bad.append(f"{rel}.py:{node.lineno} ({me}) imports {target} ({it})")
+    assert not bad, "\n".join(bad)
+
+
+def test_cli_commands_name_modules_that_exist():
+    from cnsdata.cli import COMMANDS, available_commands
+
+    assert available_commands() == COMMANDS
+
+
 def test_cnsdata_dagger_points_at_the_cnstrain_command_in_one_line(tmp_path):
     out = run_blocked("from cnsdata.cli import main\nsys.exit(main(sys.argv[1:]))\n",
                       "dagger", "--run", str(tmp_path), "--out", str(tmp_path / "dg"))

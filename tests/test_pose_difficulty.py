@@ -10,8 +10,8 @@ from scipy import stats
 from cnsdata.config import from_dict, to_dict
 from cnsdata.errors import ConfigError
 from cnsdata.geometry import pose_errors
-from cnsdata.recipe import DataRecipe, load_data_recipe
-from cnsdata.sampling import PoseConfig, hemisphere_pose_pair
+from cnsdata.dataset.recipe import DataRecipe, load_data_recipe
+from cnsdata.sim.sampling import PoseConfig, hemisphere_pose_pair
 from test_sampling import _inside, decompose
 
 NEAR = PoseConfig(relative_azimuth_deg=(-25.0, 25.0), relative_elevation_deg=(-10.0, 10.0),

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from cnsdata.dagger import load_dagger_recipe
+from cnsdata.dataset.dagger import load_dagger_recipe
 from cnsdata.errors import UserError
-from cnsdata.recipe import load_data_recipe
+from cnsdata.dataset.recipe import load_data_recipe
 from cnstrain.ablate import load_ablation
 from cnstrain.evaluate.bench import load_bench_recipe
 from cnstrain.recipe import load_train_recipe

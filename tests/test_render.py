@@ -7,8 +7,8 @@ import pybullet as p
 import pytest
 
 from cnsdata.geometry import Intrinsics, look_at
-from cnsdata.render import Renderer, depth_from_buffer, projection_matrix
-from cnsdata.scene import GroundSpec, LightSpec, SceneConfig, SceneSpec, assemble_scene
+from cnsdata.sim.render import Renderer, depth_from_buffer, projection_matrix
+from cnsdata.sim.scene import GroundSpec, LightSpec, SceneConfig, SceneSpec, assemble_scene
 
 LIGHT = LightSpec((0.3, 0.2, 0.9), (1.0, 1.0, 1.0), 2.0, 0.6, 0.6, 0.2, False)
 
@@ -142,7 +142,7 @@ def test_renderer_checks_sizes_and_engine():
 
 
 def test_a_texture_shows_on_a_mesh_without_uvs():
-    from cnsdata.textures import TextureSpec
+    from cnsdata.sim.textures import TextureSpec
 
     spec = assemble_scene(np.random.default_rng(3), "pybullet_data", SceneConfig(min_objects=1, max_objects=1,
                                                                                  textureless=True), 1.0, "train", "u")
@@ -166,7 +166,7 @@ def test_a_texture_shows_on_a_mesh_without_uvs():
 
 
 def test_contact_sheet_layout():
-    from cnsdata.contact_sheet import contact_sheet
+    from cnsdata.dataset.contact_sheet import contact_sheet
 
     a = np.zeros((40, 50, 3), np.uint8)
     b = np.full((20, 25, 3), 200, np.uint8)  # resized to the first pair's height
@@ -211,8 +211,8 @@ def test_preview_follows_a_recipe(tmp_path, capsys):
 
 @pytest.mark.parametrize("keep", [True, False])
 def test_a_textured_mesh_keeps_or_drops_its_own_texture(keep):
-    from cnsdata.catalog import load_catalog
-    from cnsdata.scene import ObjectSpec
+    from cnsdata.sim.catalog import load_catalog
+    from cnsdata.sim.scene import ObjectSpec
 
     e = load_catalog("pybullet_data").get("duck")
     duck = ObjectSpec("pybullet_data", "duck", e.path, e.split, 0.1 / e.radius, (0.0, 0.0, 0.05),
@@ -232,7 +232,7 @@ def test_a_textured_mesh_keeps_or_drops_its_own_texture(keep):
 def test_the_obj_ground_draws_what_the_vertex_array_ground_drew():
     # The ground was a vertex-array mesh until the EGL plugin was found to crash on those; the
     # OBJ ground must leave TinyRenderer's pixels as they were (datasets stay byte-identical).
-    from cnsdata.textures import TextureSpec
+    from cnsdata.sim.textures import TextureSpec
 
     K = Intrinsics(90.0, 80.0, 41.3, 30.2, 80, 64)
     T = look_at(np.array([0.35, -0.45, 0.5]), np.array([0.05, 0.0, 0.0]))
@@ -258,7 +258,7 @@ def test_the_obj_ground_draws_what_the_vertex_array_ground_drew():
 
 
 def test_ground_obj_is_written_once_per_side_and_repeat():
-    from cnsdata.render import ground_obj, ground_obj_text
+    from cnsdata.sim.render import ground_obj, ground_obj_text
 
     a = ground_obj(3.0, 16.2)
     assert ground_obj(3.0, 16.2) == a and ground_obj(3.0, 16.25) != a and ground_obj(2.0, 16.2) != a
@@ -282,10 +282,10 @@ def stage(name, **kw):
 import importlib.util
 if importlib.util.find_spec("eglRenderer") is None:
     stage("skip", reason="pybullet's eglRenderer plugin is not installed"); sys.exit(0)
-from cnsdata.catalog import load_catalog
+from cnsdata.sim.catalog import load_catalog
 from cnsdata.geometry import Intrinsics, look_at
-from cnsdata.render import Renderer
-from cnsdata.scene import SceneConfig, assemble_scene
+from cnsdata.sim.render import Renderer
+from cnsdata.sim.scene import SceneConfig, assemble_scene
 
 stage("load plugin")
 try:

@@ -9,8 +9,8 @@ from scipy import stats
 from scipy.spatial.transform import Rotation
 
 from cnsdata.geometry import Intrinsics, hemisphere_pose, is_rotation, look_at
-from cnsdata.render import Renderer
-from cnsdata.sampling import (
+from cnsdata.sim.render import Renderer
+from cnsdata.sim.sampling import (
     PoseConfig,
     VisibilityError,
     center_in_view,
@@ -18,7 +18,7 @@ from cnsdata.sampling import (
     is_blank,
     sample_visible_pair,
 )
-from cnsdata.scene import SceneConfig, assemble_scene
+from cnsdata.sim.scene import SceneConfig, assemble_scene
 
 
 @pytest.fixture(autouse=True)
@@ -187,7 +187,7 @@ def test_defaults_are_the_predecessor_protocol():
 
 
 def test_euler_zyx_equals_scipy_intrinsic_zyx():
-    from cnsdata.sampling import euler_zyx
+    from cnsdata.sim.sampling import euler_zyx
 
     rng = np.random.default_rng(3)
     for _ in range(200):

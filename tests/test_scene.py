@@ -9,10 +9,10 @@ import trimesh
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
-from cnsdata.catalog import load_catalog
-from cnsdata.render import Renderer
+from cnsdata.sim.catalog import load_catalog
+from cnsdata.sim.render import Renderer
 from cnsdata.geometry import Intrinsics, hemisphere_pose
-from cnsdata.scene import SceneConfig, SceneSpec, assemble_scene
+from cnsdata.sim.scene import SceneConfig, SceneSpec, assemble_scene
 
 
 @pytest.fixture(autouse=True)
@@ -54,7 +54,7 @@ def test_same_seed_same_spec_in_a_fresh_process():
     import subprocess
     import sys
 
-    code = ("import json, numpy as np; from cnsdata.scene import SceneConfig, assemble_scene; "
+    code = ("import json, numpy as np; from cnsdata.sim.scene import SceneConfig, assemble_scene; "
             "print(json.dumps(assemble_scene(np.random.default_rng(3), 'pybullet_data', SceneConfig(), 1.0, "
             "'train', 's3').to_dict()))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout

@@ -6,8 +6,8 @@ from scipy.spatial.transform import Rotation
 
 from cnsdata.errors import ShardError
 from cnsdata.geometry import Intrinsics, make_pose, pbvs_velocity
-from cnsdata.manifest import Manifest, ShardEntry, add_shard, read_manifest
-from cnsdata.shards import (
+from cnsdata.dataset.manifest import Manifest, ShardEntry, add_shard, read_manifest
+from cnsdata.dataset.shards import (
     REQUIRED_TOPICS,
     SCHEMAS,
     Sample,
@@ -152,7 +152,7 @@ def test_fast_png_path_equals_opencv_and_declines_other_images():
     import cv2
 
     from cnsdata.png import sub_png_rows, unfilter_sub
-    from cnsdata.shards import decode_image
+    from cnsdata.dataset.shards import decode_image
 
     rng = np.random.default_rng(3)
     rgb = rng.integers(0, 256, (33, 47, 3), dtype=np.uint8)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from cnsdata.errors import UserError
-from cnsdata.textures import (
+from cnsdata.sim.textures import (
     PATTERNS,
     TextureConfig,
     TextureSpec,
@@ -99,7 +99,7 @@ def test_texture_spec_round_trip():
 
 
 def test_cache_key_changes_with_the_generator_version(monkeypatch):
-    import cnsdata.textures as textures
+    import cnsdata.sim.textures as textures
 
     spec = TextureSpec(pattern="noise", seed=1, size=32)
     before = spec.key()

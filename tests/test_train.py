@@ -12,8 +12,8 @@ import torch
 from safetensors.torch import load_file
 
 from cnsdata.errors import ConfigError, UserError
-from cnsdata.generate import generate
-from cnsdata.recipe import load_data_recipe
+from cnsdata.dataset.generate import generate
+from cnsdata.dataset.recipe import load_data_recipe
 from cnstrain.checkpoint import complete_checkpoints, latest_checkpoint
 from cnstrain.recipe import load_train_recipe
 from cnstrain.train import fit, lr_at, read_metrics
@@ -281,7 +281,7 @@ def test_cnstrain_val_gives_the_val_loss_fit_logged(dataset, tmp_path):
 def test_constant_baseline_against_a_direct_computation(dataset):
     import numpy as np
 
-    from cnsdata.shards import read_shard
+    from cnsdata.dataset.shards import read_shard
     from cnstrain.val import constant_baseline
 
     recipe = load_train_recipe(TINY_P, overrides(dataset, "train.val_batches=1"))

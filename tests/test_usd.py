@@ -14,14 +14,14 @@ import trimesh
 from pxr import Gf, Usd, UsdGeom, UsdLux, UsdShade
 from scipy.spatial.transform import Rotation
 
-from cnsdata.catalog import load_catalog
-from cnsdata.generate import generate
+from cnsdata.sim.catalog import load_catalog
+from cnsdata.dataset.generate import generate
 from cnsdata.geometry import Intrinsics, look_at
-from cnsdata.recipe import load_data_recipe
-from cnsdata.scene import LightSpec, ObjectSpec, SceneSpec
-from cnsdata.shards import read_shard, read_shard_info
-from cnsdata.textures import TextureSpec, texture_path
-from cnsdata.usd import camera_from_usd, compliance_problems, export_scene, light_intensities
+from cnsdata.dataset.recipe import load_data_recipe
+from cnsdata.sim.scene import LightSpec, ObjectSpec, SceneSpec
+from cnsdata.dataset.shards import read_shard, read_shard_info
+from cnsdata.sim.textures import TextureSpec, texture_path
+from cnsdata.interop.usd import camera_from_usd, compliance_problems, export_scene, light_intensities
 
 ROOT = Path(__file__).resolve().parents[1]
 

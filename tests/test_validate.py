@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cnsdata.generate import generate
-from cnsdata.manifest import read_manifest, write_manifest
-from cnsdata.recipe import load_data_recipe
-from cnsdata.shards import ShardWriter, encode_image, read_shard, read_shard_info
-from cnsdata.validate import validate
+from cnsdata.dataset.generate import generate
+from cnsdata.dataset.manifest import read_manifest, write_manifest
+from cnsdata.dataset.recipe import load_data_recipe
+from cnsdata.dataset.shards import ShardWriter, encode_image, read_shard, read_shard_info
+from cnsdata.dataset.validate import validate
 
 ROOT = Path(__file__).resolve().parents[1]
 

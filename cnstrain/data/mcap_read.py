@@ -10,7 +10,7 @@ asks for its own), chunks that hold none of their messages are skipped undecompr
 message index records that follow each chunk give its messages' log times, and the summary
 section gives the channels, so a worker of a multi-worker loader pays the decompression and
 CRC of its own samples only (the writer ends a chunk after each sample). A sample is the
-group of consecutive messages sharing a ``log_time`` (the shard contract), exactly as :func:`cnsdata.shards.iter_raw_groups` groups
+group of consecutive messages sharing a ``log_time`` (the shard contract), exactly as :func:`cnsdata.dataset.shards.iter_raw_groups` groups
 them; tests check both readers agree. Any structural problem is a :class:`ShardError` naming
 the file.
 """

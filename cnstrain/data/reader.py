@@ -17,7 +17,7 @@ from torch.utils.data import get_worker_info
 from cnsdata.errors import ShardError, UserError
 from cnsdata.geometry import relative_pose
 from cnsdata.geometry.correspondence import coarse_matches
-from cnsdata.shards import decode_depth
+from cnsdata.dataset.shards import decode_depth
 
 from .augment import sample_rng
 from .decode import decode_sample

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from cnsdata.errors import ShardError, UserError
-from cnsdata.manifest import SHARD_DIR, read_manifest
+from cnsdata.dataset.manifest import SHARD_DIR, read_manifest
 
 
 @dataclass

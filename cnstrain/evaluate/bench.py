@@ -2,11 +2,11 @@
 
 A bench recipe (``recipes/bench/*.toml``) fixes everything about a set of closed-loop
 episodes: the seed, the number of episodes, the camera, the scene randomisation (a
-:class:`~cnsdata.scene.SceneConfig`), the pose protocol (a :class:`~cnsdata.sampling.PoseConfig`),
+:class:`~cnsdata.sim.scene.SceneConfig`), the pose protocol (a :class:`~cnsdata.sim.sampling.PoseConfig`),
 the scene scale and the loop (dt, gain, step limit, stop rule, success thresholds).
 
 Building a manifest from a recipe is deterministic: episode i draws its scene and a pose pair
-both views see with :mod:`cnsdata.draw` (as the datasets do), from the generators of the
+both views see with :mod:`cnsdata.sim.draw` (as the datasets do), from the generators of the
 purposes ``bench-scene`` and ``bench-poses`` at (seed, i) in that module's seed scheme. Scenes use meshes of the catalog's **test** split only, so no trained object appears.
 The manifest (``manifests/benchmarks/NAME.json``) stores each episode's scene spec, desired and
 initial camera poses, K and d*, so an episode is rebuilt exactly without drawing anything, plus
@@ -35,14 +35,14 @@ from typing import Literal, Sequence
 
 import numpy as np
 
-from cnsdata.camera import BenchCamera
+from cnsdata.sim.camera import BenchCamera
 from cnsdata.config import ConfigError, apply_overrides, from_dict, read_toml, recipe_hash, to_dict
-from cnsdata.draw import draw_pair, draw_scene, rng_for
+from cnsdata.sim.draw import draw_pair, draw_scene, rng_for
 from cnsdata.errors import UserError
 from cnsdata.geometry import Intrinsics, pose_errors
-from cnsdata.sampling import PoseConfig
-from cnsdata.scene import SceneConfig, SceneSpec
-from cnsdata.servo import DT, GAIN
+from cnsdata.sim.sampling import PoseConfig
+from cnsdata.sim.scene import SceneConfig, SceneSpec
+from cnsdata.control.servo import DT, GAIN
 
 MANIFEST_VERSION = 1
 """Format version of benchmark manifests; bumped whenever an episode's meaning changes."""
@@ -52,9 +52,9 @@ class LoopConfig:
     """The closed loop and what counts as success (the predecessor's protocol by default)."""
 
     dt: float = DT
-    """Integration step in seconds (:data:`cnsdata.servo.DT`)."""
+    """Integration step in seconds (:data:`cnsdata.control.servo.DT`)."""
     gain: float = GAIN
-    """lambda: the loop commands gain * policy velocity (:data:`cnsdata.servo.GAIN`)."""
+    """lambda: the loop commands gain * policy velocity (:data:`cnsdata.control.servo.GAIN`)."""
     max_steps: int = 600
     """Policy calls before the episode is stopped."""
     stop_velocity: float = 1e-3
@@ -210,8 +210,8 @@ def build_benchmark(recipe: BenchRecipe, progress: bool = False) -> Benchmark:
     """All episodes of ``recipe`` (deterministic; about 0.2 s per episode)."""
     from tqdm import tqdm
 
-    from cnsdata.catalog import load_catalog
-    from cnsdata.render import Renderer
+    from cnsdata.sim.catalog import load_catalog
+    from cnsdata.sim.render import Renderer
 
     catalog = load_catalog(recipe.scene.catalog)
     if not catalog.by_split(recipe.split):

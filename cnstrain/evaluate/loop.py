@@ -2,7 +2,7 @@
 
 Per step k (k = 0, 1, ...): the current image is rendered at the current pose (with the
 current-image light), the policy returns v (gain 1), the camera moves by
-``integrate_velocity(T, gain * v, dt)`` (the stepper :class:`cnsdata.servo.ServoCamera`,
+``integrate_velocity(T, gain * v, dt)`` (the stepper :class:`cnsdata.control.servo.ServoCamera`,
 which DAgger collection drives too). Stop rules, checked in this order:
 
 - ``converged``: the policy's unit-world speed sqrt(|nu / d*|^2 + |omega|^2) stayed below
@@ -35,9 +35,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cnsdata.geometry import pbvs_velocity, pose_errors, relative_pose
-from cnsdata.policy import Observation
-from cnsdata.sampling import center_in_view
-from cnsdata.servo import ServoCamera
+from cnsdata.control.policy import Observation
+from cnsdata.sim.sampling import center_in_view
+from cnsdata.control.servo import ServoCamera
 
 from .bench import Episode, LoopConfig
 

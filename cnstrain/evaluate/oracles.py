@@ -30,7 +30,7 @@ import numpy as np
 
 from cnsdata.geometry import (Intrinsics, denormalize_velocity, hybrid_velocity, invert_pose, make_pose,
                               pbvs_velocity, relative_pose, use_hybrid)
-from cnsdata.policy import Observation, PBVSOracle
+from cnsdata.control.policy import Observation, PBVSOracle
 
 __all__ = ["CanonicalOracle", "HybridOracle", "PBVSOracle"]
 

@@ -1,11 +1,11 @@
-"""Every policy the benchmark runs, by name or by path, behind :class:`cnsdata.policy.Policy`.
+"""Every policy the benchmark runs, by name or by path, behind :class:`cnsdata.control.policy.Policy`.
 
 A POLICY argument is one of:
 
 - a baseline name: ``pbvs-oracle`` (PBVS on the true pose, the ceiling), ``hybrid-oracle``
   (the hybrid law on the true pose, :mod:`.oracles`), ``canonical-oracle``
   (a perfect canonical-camera policy, see :mod:`.oracles`), ``sift-pbvs``, ``orb-pbvs``,
-  ``sift-ibvs``, ``orb-ibvs`` (:mod:`cnsdata.baselines`);
+  ``sift-ibvs``, ``orb-ibvs`` (:mod:`cnsdata.control.baselines`);
 - a training run directory (its latest complete checkpoint), a checkpoint folder
   (``RUN/checkpoints/step-N``) or a ``model.safetensors`` file: the neural policy.
 
@@ -19,7 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from cnsdata.baselines import BASELINES
+from cnsdata.control.baselines import BASELINES
 from cnsdata.errors import UserError
 
 ORACLES = ("pbvs-oracle", "hybrid-oracle", "canonical-oracle")
@@ -81,7 +81,7 @@ def make_spec(policy: str, **options) -> PolicySpec:
 def build_policy(spec: PolicySpec):
     """Instantiate the policy a spec names (in the worker that runs it)."""
     if spec.policy == "pbvs-oracle":
-        from cnsdata.policy import PBVSOracle
+        from cnsdata.control.policy import PBVSOracle
 
         policy = PBVSOracle()
     elif spec.policy == "hybrid-oracle":

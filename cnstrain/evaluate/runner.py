@@ -14,14 +14,14 @@ _WORKER: dict = {}
 
 
 def _init_pool_worker(*args) -> None:
-    from cnsdata._pybullet import quiet_worker
+    from cnsdata.sim._pybullet import quiet_worker
 
     quiet_worker()  # results travel back through the pool; nothing for stdout
     _init_worker(*args)
 
 
 def _init_worker(spec: PolicySpec, width: int, height: int, engine: str, threads: int | None = None) -> None:
-    from cnsdata.render import Renderer
+    from cnsdata.sim.render import Renderer
 
     if threads is not None:  # one OpenCV thread: no oversubscription, and the same numerics in every mode
         import cv2

@@ -13,7 +13,7 @@ from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 from scipy.linalg import block_diag
 
-from cnsdata.policy import Observation
+from cnsdata.control.policy import Observation
 
 
 class KalmanSmoothed:

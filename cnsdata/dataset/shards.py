@@ -42,11 +42,11 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 from scipy.spatial.transform import Rotation
 
-from . import __version__
-from .errors import ShardError
-from .fileio import file_sha256, fsync_dir
-from .geometry import Intrinsics, quat_from_matrix
-from .png import encode_png, sub_png_rows, unfilter_sub
+from .. import __version__
+from ..errors import ShardError
+from ..fileio import file_sha256, fsync_dir
+from ..geometry import Intrinsics, quat_from_matrix
+from ..png import encode_png, sub_png_rows, unfilter_sub
 
 LIBRARY = f"cnsv2-pipeline/{__version__}"
 """Fixed writer identity: the same recipe and seed give byte-identical shards."""

@@ -37,9 +37,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import optional_key
-from .errors import UserError
-from .geometry import Intrinsics, hemisphere_pose, invert_pose
+from ..config import optional_key
+from ..errors import UserError
+from ..geometry import Intrinsics, hemisphere_pose, invert_pose
 from .scene import _check_range
 
 
@@ -177,7 +177,7 @@ def offset_pose(rng: np.random.Generator, T_world_des: np.ndarray, distance: flo
     frame: a translation along a uniform direction of length log-uniform in ``translation``
     times ``distance`` (metres), and a rotation about a uniform axis by an angle log-uniform
     in ``rotation_deg``. Draw order: direction, length, axis, angle."""
-    from .geometry.se3 import rotation_from_rotvec
+    from ..geometry.se3 import rotation_from_rotvec
 
     t = _unit_vector(rng) * _log_uniform(rng, translation) * distance
     axis = _unit_vector(rng)
@@ -250,7 +250,7 @@ def sample_visible_pair(renderer, spec, rng: np.random.Generator, cfg: PoseConfi
     ``renderer`` must have ``spec`` loaded (``renderer.load_scene(spec)``); the desired image
     uses ``spec.light_for("desired")``, the current image ``spec.light_for("current")``.
     Returns ``(T_world_des, T_world_cur, (render_des, render_cur), rejections)``: the renders
-    are :class:`~cnsdata.render.RenderOutput` (depth / seg only as requested) and
+    are :class:`~cnsdata.sim.render.RenderOutput` (depth / seg only as requested) and
     ``rejections`` counts the redraws by reason (``center_out_of_view``, ``few_object_pixels``,
     ``blank_image``) plus ``tries``. Raises :class:`VisibilityError` after ``cfg.max_tries``.
     """

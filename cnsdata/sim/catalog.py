@@ -15,7 +15,7 @@ A catalog manifest (``manifests/catalogs/NAME.json``) lists usable meshes::
   radius drawn in metres, so the units never matter.
 - ``split`` comes from a hash of the id (80 % train, 10 % val, 10 % test), so it is stable
   when a catalog grows and evaluation can use objects never seen in training. A scene uses
-  meshes of one split only: the split of the scene (see :func:`cnsdata.scene.assemble_scene`).
+  meshes of one split only: the split of the scene (see :func:`cnsdata.sim.scene.assemble_scene`).
 
 The built-in catalog ``pybullet_data`` (manifest committed under ``manifests/catalogs/``)
 holds the thousand procedural ``random_urdfs`` objects and the real object meshes shipped in
@@ -37,8 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import UserError
-from .fileio import file_sha256
+from ..errors import UserError
+from ..fileio import file_sha256
 
 FORMAT = "cnsdata-catalog/1"
 BUILTIN = "pybullet_data"
@@ -208,7 +208,7 @@ def box_uv_obj(src: str, sha: str, center: tuple, radius: float, cache: str) -> 
     """
     import trimesh
 
-    from .fileio import atomic_write_bytes
+    from ..fileio import atomic_write_bytes
 
     out = Path(cache) / "meshes" / f"{sha[:32]}-uv{UV_VERSION}.obj"
     if out.is_file():
@@ -264,7 +264,7 @@ def hull_points(path: str, max_points: int = 256) -> np.ndarray:
     """
     import io
 
-    from .fileio import atomic_write_bytes, file_cache_key
+    from ..fileio import atomic_write_bytes, file_cache_key
     from .textures import cache_dir
 
     cached = cache_dir() / "hulls" / f"{file_cache_key(path, max_points)}.npy"
@@ -449,7 +449,7 @@ def pybullet_data_catalog() -> tuple[dict, list[dict]]:
 
 def write_catalog(catalog: dict, out: str | Path) -> Path:
     """Save a manifest (root made relative to the manifest's folder when it is a path)."""
-    from .fileio import atomic_write_bytes
+    from ..fileio import atomic_write_bytes
 
     out = Path(out)
     data = dict(catalog)

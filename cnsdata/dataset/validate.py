@@ -27,10 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ShardError
-from .geometry import Intrinsics, is_rotation, normalized_label, relative_pose
+from ..errors import ShardError
+from ..fileio import file_sha256
+from ..geometry import Intrinsics, is_rotation, normalized_label, relative_pose
 from .manifest import SHARD_DIR, read_manifest
-from .fileio import file_sha256
 from .shards import LIBRARY, REQUIRED_TOPICS, SCHEMAS, read_shard_info
 
 LABEL_TOL = 1e-6
@@ -200,8 +200,8 @@ def _check_shard_star(args):
 
 def deep_check(dataset_dir: Path, manifest, n: int, seed: int = 0) -> list[Problem]:
     """Re-render ``n`` random samples from their scene specs; compare with the stored images."""
-    from .render import Renderer
-    from .scene import SceneSpec
+    from ..sim.render import Renderer
+    from ..sim.scene import SceneSpec
     from .shards import decode_image, read_shard
 
     problems: list[Problem] = []
@@ -271,7 +271,7 @@ def validate(dataset_dir: str | Path, deep: int = 0, workers: int = 2) -> dict:
         else:
             jobs.append((str(shard_dir / e.name), e.samples, e.sha256))
     if workers > 1 and len(jobs) > 1:
-        from ._pybullet import quiet_worker
+        from ..sim._pybullet import quiet_worker
 
         with mp.get_context("spawn").Pool(min(workers, len(jobs)), initializer=quiet_worker) as pool:
             reports = pool.map(_check_shard_star, jobs)

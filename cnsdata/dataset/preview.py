@@ -10,16 +10,16 @@ from __future__ import annotations
 import dataclasses
 import time
 
-from .config import add_set_argument
-from .errors import UserError
-from .geometry import Intrinsics, pose_errors
+from ..config import add_set_argument
+from ..errors import UserError
+from ..geometry import Intrinsics, pose_errors
 
 MODES = ("default", "textureless", "illumination")
 
 
 def mode_config(mode: str, base=None):
     """The scene config of a preview mode, derived from ``base`` (default config)."""
-    from .scene import SceneConfig
+    from ..sim.scene import SceneConfig
 
     base = SceneConfig() if base is None else base
     if mode == "default":
@@ -35,14 +35,14 @@ def render_pairs(n_pairs: int, seed: int, size: int, scene_cfg=None, pose_cfg=No
                  scene_scale: float = 1.0, engine: str = "tiny", catalog=None, K: Intrinsics | None = None):
     """Render ``n_pairs`` pairs, one scene each, with the canonical camera at ``size`` px (or
     with ``K`` when given). Pair i draws from the purposes ``preview-scene`` and
-    ``preview-poses`` at root ``[seed, i]`` (:mod:`cnsdata.draw`).
+    ``preview-poses`` at root ``[seed, i]`` (:mod:`cnsdata.sim.draw`).
 
     Returns a list of dicts with keys scene, T_world_des, T_world_cur, des, cur
     (RenderOutput), rejections, times (seconds: assemble, sample_and_render)."""
-    from .draw import draw_pair, draw_scene, rng_for
-    from .render import Renderer
-    from .sampling import PoseConfig
-    from .scene import SceneConfig
+    from ..sim.draw import draw_pair, draw_scene, rng_for
+    from ..sim.render import Renderer
+    from ..sim.sampling import PoseConfig
+    from ..sim.scene import SceneConfig
 
     scene_cfg = SceneConfig() if scene_cfg is None else scene_cfg
     pose_cfg = PoseConfig() if pose_cfg is None else pose_cfg
@@ -93,7 +93,7 @@ def configure_parser(parser) -> None:
 
 def run(args) -> int:
     from .contact_sheet import contact_sheet
-    from .render import ENGINES
+    from ..sim.render import ENGINES
 
     if args.pairs < 1 or (args.size is not None and args.size < 16):
         raise UserError("--pairs must be >= 1 and --size >= 16")

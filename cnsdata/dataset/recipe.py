@@ -11,12 +11,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Sequence
 
-from .camera import CameraConfig
-from .config import apply_overrides, from_dict, optional_key, read_toml, recipe_hash, to_dict
-from .sampling import PoseConfig
-from .scene import SceneConfig
-
-SPLITS = ("train", "val", "test")
+from ..config import apply_overrides, from_dict, optional_key, read_toml, recipe_hash, to_dict
+from ..sim.camera import CameraConfig
+from ..sim.sampling import PoseConfig
+from ..sim.scene import SceneConfig
 
 
 @dataclass(frozen=True)
@@ -109,7 +107,7 @@ def load_data_recipe(path: str | Path, overrides: dict | None = None, sets: Sequ
     gives them, are applied."""
     data = read_toml(path)
     if overrides:
-        from .config import deep_merge
+        from ..config import deep_merge
 
         data = deep_merge(data, overrides)
     return from_dict(DataRecipe, apply_overrides(data, sets), path)

@@ -16,8 +16,8 @@ import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from .errors import UserError
-from .fileio import atomic_write_text
+from ..errors import UserError
+from ..fileio import atomic_write_text
 
 FORMAT = "cnsv2-dataset"
 FORMAT_VERSION = 1

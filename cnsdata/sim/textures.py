@@ -28,8 +28,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .errors import UserError
-from .fileio import atomic_write_bytes, file_cache_key
+from ..errors import UserError
+from ..fileio import atomic_write_bytes, file_cache_key
 
 PATTERNS = ("noise", "checker", "stripes", "gradient", "blobs", "cells")
 """Procedural pattern names, in the order :func:`sample_texture` indexes them."""
@@ -312,7 +312,7 @@ def texture_path(spec: TextureSpec, max_side: int | None = None) -> str:
         return _fitted(path, max_side) if max_side else path
     path = cache_dir() / "textures" / f"{spec.pattern}-{spec.key()}.png"
     if not path.is_file():
-        from .png import encode_png
+        from ..png import encode_png
 
         # The project's png: pybullet (stb_image) loads it in 1.2 ms against 1.5 ms for
         # OpenCV's default encoding, and it is 30 % smaller; the pixels are the same.

@@ -27,9 +27,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .geometry import make_pose, pbvs_velocity
-from .geometry.denormalize import triangulate_depths
-from .geometry.hybrid import point_interaction_matrix
+from ..geometry import make_pose, pbvs_velocity
+from ..geometry.denormalize import triangulate_depths
+from ..geometry.hybrid import point_interaction_matrix
 from .policy import Observation
 
 DETECTORS = ("sift", "orb")

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .geometry import relative_pose, rotvec
+from ..geometry import relative_pose, rotvec
 from .manifest import SHARD_DIR, read_manifest
 from .shards import decode_image, read_shard, read_shard_info
 

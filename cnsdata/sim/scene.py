@@ -412,8 +412,8 @@ def assemble_scene(rng: np.random.Generator, catalog: Catalog | str, cfg: SceneC
                    split: str, scene_id: str, timings: dict | None = None) -> SceneSpec:
     """Draw and settle one scene (see the module docstring); deterministic in ``rng``'s state.
 
-    ``catalog`` is a :class:`~cnsdata.catalog.Catalog` or a name/path for
-    :func:`~cnsdata.catalog.load_catalog`; only its meshes of ``split`` are used. When
+    ``catalog`` is a :class:`~cnsdata.sim.catalog.Catalog` or a name/path for
+    :func:`~cnsdata.sim.catalog.load_catalog`; only its meshes of ``split`` are used. When
     ``timings`` is a dict, the seconds spent on collision hulls and on settling are added to
     its ``"hulls"`` and ``"settle"`` keys (for the benchmark).
     """

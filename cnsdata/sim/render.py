@@ -45,10 +45,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..fileio import atomic_write_bytes
+from ..geometry import Intrinsics, invert_pose
 from ._pybullet import c_output_discarded
 from .catalog import load_catalog
-from .fileio import atomic_write_bytes
-from .geometry import Intrinsics, invert_pose
 from .scene import LightSpec, SceneSpec
 from .textures import cache_dir, texture_path
 
@@ -281,7 +281,7 @@ class Renderer:
         """Build ``spec``'s ground and objects (visual bodies only), replacing any scene.
 
         ``catalogs`` optionally maps catalog names to loaded catalogs (an object's catalog is
-        matched by name or manifest path); otherwise :func:`~cnsdata.catalog.load_catalog`
+        matched by name or manifest path); otherwise :func:`~cnsdata.sim.catalog.load_catalog`
         finds it by the name or path stored in the spec.
         """
         if self.client is None:

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .geometry import Intrinsics
+from ..geometry import Intrinsics
 
 MIN_SIDE, MAX_SIDE = 16, 4096
 MIN_FOCAL_SCALE, MAX_FOCAL_SCALE = 0.1, 10.0

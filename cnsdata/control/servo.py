@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import Intrinsics, integrate_velocity
+from ..geometry import Intrinsics, integrate_velocity
 
 GAIN = 2.0
 """lambda: the loop commands gain * policy velocity."""

@@ -3,7 +3,7 @@
 A dataset is ``num_shards`` independent work units. Shard k holds samples
 ``[k S, (k + 1) S)``; consecutive groups of ``samples_per_scene`` samples share a scene. Every
 random draw derives from (recipe seed, purpose, scene or sample index) by the seed scheme of
-:mod:`cnsdata.draw`, so a shard's bytes depend on the recipe and the code only: not on the
+:mod:`cnsdata.sim.draw`, so a shard's bytes depend on the recipe and the code only: not on the
 number of workers, the engine, the order shards finish in, or earlier interrupted runs.
 
 Run again on the same directory, the command verifies the finished shards (sha256 against the
@@ -25,12 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
-from .config import add_set_argument
-from .errors import UserError
-from .fileio import file_sha256
-from .draw import SCENE_ATTEMPTS, NoVisibleScene, draw_pair, draw_scene, redraw_scenes, rng_for, scene_split
-from .geometry import normalized_label, relative_pose
+from .. import __version__
+from ..config import add_set_argument
+from ..errors import UserError
+from ..fileio import file_sha256
+from ..geometry import normalized_label, relative_pose
+from ..sim.draw import SCENE_ATTEMPTS, NoVisibleScene, draw_pair, draw_scene, redraw_scenes, rng_for, scene_split
 from .manifest import SHARD_DIR, Manifest, ShardEntry, add_shard, locked, read_manifest, manifest_path
 from .recipe import DataRecipe, load_data_recipe, recipe_from_dict
 from .shards import Sample, ShardWriter, depth_stride_view, encode_image
@@ -108,8 +108,8 @@ class ShardBuilder:
     """Owns one renderer and the loaded catalog; builds shards of one recipe in a process."""
 
     def __init__(self, recipe: DataRecipe, revision: str | None = None):
-        from .catalog import load_catalog
-        from .render import Renderer
+        from ..sim.catalog import load_catalog
+        from ..sim.render import Renderer
 
         self.recipe = recipe
         self.revision = revision or git_revision()
@@ -372,7 +372,7 @@ def _run(args: list[tuple], workers: int, engine: str, ray_address: str | None):
             _BUILDERS.clear()
     else:
         # spawn: each worker starts clean and owns one pybullet client.
-        from ._pybullet import quiet_worker
+        from ..sim._pybullet import quiet_worker
 
         with mp.get_context("spawn").Pool(workers, initializer=quiet_worker) as pool:
             yield from pool.imap_unordered(_build_shard_star, args)

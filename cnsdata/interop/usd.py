@@ -36,22 +36,22 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, UsdUtils, Vt
 from scipy.spatial.transform import Rotation
 
-from .catalog import load_catalog
-from .errors import UserError
-from .geometry import Intrinsics
-from .manifest import SHARD_DIR, read_manifest
-from .render import FAR_PER_SCALE, NEAR_PER_SCALE
-from .scene import LightSpec, ObjectSpec, SceneSpec
-from .shards import iter_raw_groups, read_shard_info
-from .fileio import atomic_output, atomic_write_bytes
-from .textures import texture_path
+from ..dataset.manifest import SHARD_DIR, read_manifest
+from ..dataset.shards import iter_raw_groups, read_shard_info
+from ..errors import UserError
+from ..fileio import atomic_output, atomic_write_bytes
+from ..geometry import Intrinsics
+from ..sim.catalog import load_catalog
+from ..sim.render import FAR_PER_SCALE, NEAR_PER_SCALE
+from ..sim.scene import LightSpec, ObjectSpec, SceneSpec
+from ..sim.textures import texture_path
 
 USD_SUFFIXES = (".usda", ".usd", ".usdc")
 HORIZONTAL_APERTURE = 20.955
 """Horizontal aperture of every exported camera (USD's default, "mm"); the focal length and
 the vertical aperture follow from K. Only their ratios reach the image."""
 GROUND_SPECULAR = 0.05
-"""Specular coefficient of the ground (as in :mod:`cnsdata.render`)."""
+"""Specular coefficient of the ground (as in :mod:`cnsdata.sim.render`)."""
 _CV_TO_USD = np.diag([1.0, -1.0, -1.0, 1.0])
 """OpenCV camera axes (x right, y down, z forward) to USD camera axes (x right, y up, z back)."""
 

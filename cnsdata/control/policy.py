@@ -14,7 +14,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from .geometry import Intrinsics, pbvs_velocity, relative_pose
+from ..geometry import Intrinsics, pbvs_velocity, relative_pose
 
 
 @dataclass

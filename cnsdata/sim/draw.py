@@ -1,6 +1,6 @@
 """Drawing a scene and its visible pose pairs, and the one seed scheme every draw follows.
 
-Used by the datasets (``cnsdata generate``), DAgger episodes (:mod:`cnsdata.dagger`), the
+Used by the datasets (``cnsdata generate``), DAgger episodes (:mod:`cnsdata.dataset.dagger`), the
 benchmark episode sets (``cnstrain.evaluate.bench``) and ``cnsdata preview``.
 
 **The seed scheme.** Every random draw has its own generator,
@@ -32,7 +32,7 @@ draws never meet, so equal codes there are harmless). A new kind of draw takes a
 
 **Drawing.** :func:`draw_scene` assembles a scene and loads it into the renderer;
 :func:`draw_pair` finds a desired/current pose pair from which both images see the scene
-(:func:`~cnsdata.sampling.sample_visible_pair`) and its scene scale d*; :func:`redraw_scenes`
+(:func:`~cnsdata.sim.sampling.sample_visible_pair`) and its scene scale d*; :func:`redraw_scenes`
 retries a scene, up to :data:`SCENE_ATTEMPTS` times, while one of its pairs finds no view.
 """
 
@@ -44,8 +44,8 @@ from typing import Callable, TypeVar
 
 import numpy as np
 
-from .geometry import Intrinsics, invert_pose
-from .recipe import SPLITS
+from ..geometry import Intrinsics, invert_pose
+from .catalog import SPLITS
 from .sampling import PoseConfig, VisibilityError
 
 PURPOSES = {
@@ -83,11 +83,11 @@ def scene_scale_of(T_world_des: np.ndarray, center) -> float:
 
 def draw_scene(rng: np.random.Generator, catalog, config, scene_scale: float, split: str, scene_id: str, renderer,
                catalogs: dict | None = None, times: dict | None = None):
-    """Assemble a scene (:func:`~cnsdata.scene.assemble_scene`) from ``rng`` and load it into
+    """Assemble a scene (:func:`~cnsdata.sim.scene.assemble_scene`) from ``rng`` and load it into
     ``renderer`` (with ``catalogs``, by default none: found by the names in the spec).
 
     ``times``, when given, has the seconds spent assembling and loading added to its
-    ``"assemble"`` and ``"load"`` entries. Returns the :class:`~cnsdata.scene.SceneSpec`."""
+    ``"assemble"`` and ``"load"`` entries. Returns the :class:`~cnsdata.sim.scene.SceneSpec`."""
     from .scene import assemble_scene
 
     t0 = time.perf_counter()
@@ -119,7 +119,7 @@ class PosePair:
 def draw_pair(renderer, spec, rng: np.random.Generator, poses: PoseConfig, K: Intrinsics,
               depth: bool = False) -> PosePair:
     """A visible pose pair of the loaded scene ``spec`` from ``rng`` (both views rendered with
-    K, with depth when asked); raises :class:`~cnsdata.sampling.VisibilityError` when none is
+    K, with depth when asked); raises :class:`~cnsdata.sim.sampling.VisibilityError` when none is
     found within the pose config's tries."""
     from .sampling import sample_visible_pair
 
@@ -138,7 +138,7 @@ class NoVisibleScene(VisibilityError):
 def redraw_scenes(draw: Callable[[int], T], on_redraw: Callable[[VisibilityError], None] | None = None,
                   attempts: int = SCENE_ATTEMPTS) -> T:
     """``draw(attempt)`` for attempt = 0, 1, ...: the first result for which it raised no
-    :class:`~cnsdata.sampling.VisibilityError`. ``on_redraw`` is told of each failed attempt;
+    :class:`~cnsdata.sim.sampling.VisibilityError`. ``on_redraw`` is told of each failed attempt;
     after ``attempts`` failures :class:`NoVisibleScene` (holding the last error) is raised."""
     for attempt in range(attempts):
         try:
