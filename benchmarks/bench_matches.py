@@ -58,9 +58,9 @@ def rate(path: Path, matches) -> float:
 
 def matches_alone(path: Path, reps: int = 200) -> float:
     """Microseconds of coarse_matches per sample (depth already decoded)."""
+    from cnsdata.dataset.shards import read_shard
     from cnsdata.geometry import relative_pose
     from cnsdata.geometry.correspondence import coarse_matches
-    from cnsdata.dataset.shards import read_shard
 
     s = next(read_shard(sorted((path / "shards").glob("*.mcap"))[0], decode_images=False))
     T = relative_pose(s.T_world_des, s.T_world_cur)

@@ -124,8 +124,8 @@ def random_images(B, size, device, seed):
 
 
 def bench_network(device, repeats, amp):
-    from cnsdata.geometry import Intrinsics
     from cnsdata.control.policy import Observation
+    from cnsdata.geometry import Intrinsics
     from cnstrain.policy import NeuralPolicy
 
     dtype = "bf16 autocast" if amp else "fp32"

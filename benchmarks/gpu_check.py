@@ -12,7 +12,7 @@ exception as a string instead of ending the run; the whole run stops at ``--hard
 - ``env``: the machine, torch / CUDA / pybullet versions, CUDA start-up time.
 - ``egl``: pybullet's EGL plugin loads (GL vendor and renderer as the plugin prints them; a
   software rasteriser such as llvmpipe is reported as such); the exact-pinhole marker check of
-  tests/test_render.py under TinyRenderer and under EGL (square and non-square images, off-centre
+  tests/sim/test_render.py under TinyRenderer and under EGL (square and non-square images, off-centre
   principal points, 0.5 px tolerance: it measures the principal-point shift assumed for EGL in
   ``cnsdata.sim.render.PIXEL_SHIFT``); whether ``Renderer(engine="egl").load_scene`` survives a scene
   (pybullet 3.2.7's EGL plugin segfaulted on the vertex-array ground quad the renderer used to
@@ -333,19 +333,19 @@ def _marker_spec():
 def marker_cameras():
     from cnsdata.geometry import Intrinsics
 
-    # The cameras of tests/test_render.py: wide with an off-centre principal point, tall and far
+    # The cameras of tests/sim/test_render.py: wide with an off-centre principal point, tall and far
     # off-centre, square canonical.
     return [Intrinsics(80.0, 90.0, 40.3, 35.7, 96, 64), Intrinsics(120.0, 100.0, 20.0, 70.0, 64, 128),
             Intrinsics.canonical(128)]
 
 
 def marker_check(engine: str, markers: int = 5) -> dict:
-    """The exact-pinhole marker test of tests/test_render.py, as a measurement: a small sphere at
+    """The exact-pinhole marker test of tests/sim/test_render.py, as a measurement: a small sphere at
     a known pixel and depth must be found (segmentation centroid, pixel centres at +0.5) within
     0.5 px of where the pinhole model puts it; the depth at its centre pixel within 0.3 radius of
     the front surface. The scene is the test's: a 0.1 mm ground quad and the markers."""
-    from cnsdata.sim._pybullet import import_pybullet
     from cnsdata.geometry import look_at
+    from cnsdata.sim._pybullet import import_pybullet
     from cnsdata.sim.render import PIXEL_SHIFT, Renderer
 
     p = import_pybullet()
@@ -458,8 +458,8 @@ def child_egl_ground(args: dict, result: dict, save) -> None:
 
 def child_scenes(args: dict, result: dict, save) -> None:
     """Render the same scenes and poses with one engine; times and images (npz) per size."""
-    from cnsdata.sim.catalog import load_catalog
     from cnsdata.geometry import Intrinsics
+    from cnsdata.sim.catalog import load_catalog
     from cnsdata.sim.render import Renderer
     from cnsdata.sim.sampling import PoseConfig, center_in_view, hemisphere_pose_pair
     from cnsdata.sim.scene import SceneConfig, assemble_scene
@@ -1230,8 +1230,8 @@ def make_policy(model, device, precision: str):
 def section_inference(run: Runner, sec: Section):
     import torch
 
-    from cnsdata.geometry import Intrinsics
     from cnsdata.control.policy import Observation
+    from cnsdata.geometry import Intrinsics
 
     plan, r = run.plan, sec.results
     dev = torch.device("cuda" if run.cuda else "cpu")

@@ -1,7 +1,7 @@
 """cnsdata: build, check and look at datasets for CNSv2 image servoing (no torch needed).
 
 Layers, lowest first; a module imports only from its own layer and the layers before it
-(tests/test_packaging.py checks every import, lazy ones included):
+(tests/cli/test_packaging.py checks every import, lazy ones included):
 
 1. base, the modules at the top: ``errors``, ``fileio`` (atomic writes, hashes), ``config``
    (TOML recipes, ``--set``), ``png`` (the shards' and textures' encoder). They import

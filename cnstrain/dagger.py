@@ -24,11 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from cnsdata.sim import sampling
-from cnsdata.dataset.dagger import DaggerSettings, DaggerWorld, collect_shards, configure_parser, load_dagger_recipe
-from cnsdata.errors import UserError
-from cnsdata.dataset.recipe import DataRecipe
 from cnsdata.control.servo import ServoCamera
+from cnsdata.dataset.dagger import DaggerSettings, DaggerWorld, collect_shards, configure_parser, load_dagger_recipe
+from cnsdata.dataset.recipe import DataRecipe
+from cnsdata.errors import UserError
+from cnsdata.sim import sampling
 
 __all__ = ["PolicyRollouts", "collect", "configure_parser", "run"]
 

@@ -47,8 +47,8 @@ def constant_baseline(recipe) -> dict:
     this one's has learnt nothing about the direction of motion."""
     import numpy as np
 
-    from cnsdata.geometry import sigma_inv
     from cnsdata.dataset.manifest import SHARD_DIR, read_manifest
+    from cnsdata.geometry import sigma_inv
 
     from .data.mcap_read import read_pairs
 

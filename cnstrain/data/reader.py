@@ -14,10 +14,10 @@ import numpy as np
 import torch
 from torch.utils.data import get_worker_info
 
+from cnsdata.dataset.shards import decode_depth
 from cnsdata.errors import ShardError, UserError
 from cnsdata.geometry import relative_pose
 from cnsdata.geometry.correspondence import coarse_matches
-from cnsdata.dataset.shards import decode_depth
 
 from .augment import sample_rng
 from .decode import decode_sample

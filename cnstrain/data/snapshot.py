@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cnsdata.errors import ShardError, UserError
 from cnsdata.dataset.manifest import SHARD_DIR, read_manifest
+from cnsdata.errors import ShardError, UserError
 
 
 @dataclass

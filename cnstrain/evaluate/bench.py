@@ -35,14 +35,14 @@ from typing import Literal, Sequence
 
 import numpy as np
 
-from cnsdata.sim.camera import BenchCamera
 from cnsdata.config import ConfigError, apply_overrides, from_dict, read_toml, recipe_hash, to_dict
-from cnsdata.sim.draw import draw_pair, draw_scene, rng_for
+from cnsdata.control.servo import DT, GAIN
 from cnsdata.errors import UserError
 from cnsdata.geometry import Intrinsics, pose_errors
+from cnsdata.sim.camera import BenchCamera
+from cnsdata.sim.draw import draw_pair, draw_scene, rng_for
 from cnsdata.sim.sampling import PoseConfig
 from cnsdata.sim.scene import SceneConfig, SceneSpec
-from cnsdata.control.servo import DT, GAIN
 
 MANIFEST_VERSION = 1
 """Format version of benchmark manifests; bumped whenever an episode's meaning changes."""

@@ -34,10 +34,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cnsdata.geometry import pbvs_velocity, pose_errors, relative_pose
 from cnsdata.control.policy import Observation
-from cnsdata.sim.sampling import center_in_view
 from cnsdata.control.servo import ServoCamera
+from cnsdata.geometry import pbvs_velocity, pose_errors, relative_pose
+from cnsdata.sim.sampling import center_in_view
 
 from .bench import Episode, LoopConfig
 

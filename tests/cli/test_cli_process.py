@@ -1,0 +1,84 @@
+"""What a user sees of a real command run as a process: no pybullet banner, real errors still
+shown, and a Ctrl-C that ends in one line and exit 130."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = ROOT / "recipes" / "data" / "tiny.toml"
+SMALL = ["--set", "output.num_shards=2", "--set", "output.samples_per_shard=2", "--set", "output.samples_per_scene=2"]
+
+
+def _cnsdata(*args, **kwargs):
+    return subprocess.run([sys.executable, "-m", "cnsdata", *map(str, args)], capture_output=True, text=True,
+                          cwd=ROOT, timeout=300, **kwargs)
+
+
+def test_generate_prints_no_pybullet_banner(tmp_path):
+    """Parent and spawned workers import pybullet; none of them shows its build banner."""
+    r = _cnsdata("generate", TINY, "--out", tmp_path / "d", "--workers", "2", "--no-progress", *SMALL)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "build time" not in r.stdout + r.stderr
+    assert "wrote 2 shards" in r.stdout
+
+
+def test_errors_after_the_import_still_reach_stderr():
+    code = ("import os, sys\nfrom cnsdata.sim._pybullet import connect_direct\nconnect_direct()\n"
+            "os.write(2, b'C-level error\\n')\nprint('python error', file=sys.stderr)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "build time" not in r.stdout + r.stderr
+    assert r.stderr.splitlines() == ["C-level error", "python error"]
+
+
+def _wait_for(predicate, seconds: float) -> bool:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def _children(pid: int) -> list[int]:
+    return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+
+
+def test_ctrl_c_with_workers_is_one_line_and_exit_130(tmp_path):
+    """A terminal's Ctrl-C sends SIGINT to the whole process group while workers build
+    shards. The workers get it first here, a second ahead of the parent (where the two race,
+    a worker's traceback shows only sometimes): they ignore it, and the parent says
+    "interrupted" once and exits 130."""
+    out = tmp_path / "d"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cnsdata", "generate", str(TINY), "--out", str(out), "--workers", "2", "--no-progress",
+         "--set", "output.num_shards=64", "--set", "output.samples_per_shard=4", "--set", "output.samples_per_scene=2"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        def one_shard_done() -> bool:
+            try:
+                return bool(json.loads((out / "dataset.json").read_text())["shards"])
+            except (OSError, ValueError, KeyError):
+                return False
+
+        assert _wait_for(one_shard_done, 120), "no shard finished"
+        workers = _children(proc.pid)  # the pool's workers and multiprocessing's resource tracker
+        assert len(workers) >= 2
+        for pid in workers:
+            os.kill(pid, signal.SIGINT)
+        time.sleep(1.0)
+        assert proc.poll() is None  # the workers went on
+        os.killpg(proc.pid, signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    assert proc.returncode == 130, stderr[-2000:]
+    assert stderr.strip().splitlines() == ["cnsdata: interrupted"], stderr[-2000:]
+    assert "Traceback" not in stdout

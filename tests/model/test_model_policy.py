@@ -1,0 +1,161 @@
+"""NeuralPolicy end to end on random images: a finite velocity through the Policy interface,
+and each branch of the hybrid/PBVS switch reproduced from its documented steps."""
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import cnstrain.policy as policy_module
+from cnsdata.control.policy import Observation, Policy
+from cnsdata.errors import UserError
+from cnsdata.geometry import Intrinsics, denormalize_velocity, hybrid_velocity, inverse_pbvs
+from cnstrain.model import CNSNet, ModelConfig, save_model
+from cnstrain.policy import NeuralPolicy
+
+TINY = dict(image_size=64, width=32, depth=1, heads=2, matching_layers=("self", "cross"), anchors=4,
+            fine_width=8, controller_width=32, controller_depth=1)
+K_REAL = Intrinsics(300.0, 300.0, 160.0, 120.0, 320, 240)
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return CNSNet(ModelConfig(**TINY)).eval()
+
+
+def observation(seed=0, d_star=0.8):
+    rng = np.random.default_rng(seed)
+    img = lambda: rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)  # noqa: E731
+    return Observation(img(), img(), K_REAL, d_star)
+
+
+def network_velocity(model, obs):
+    t = lambda im: torch.from_numpy(cv2.resize(im, (64, 64), interpolation=cv2.INTER_AREA)).permute(2, 0, 1)[None]  # noqa: E731
+    with torch.no_grad():
+        return model(t(obs.current_rgb), t(obs.desired_rgb)).velocity()[0].double().numpy()
+
+
+def test_acts_through_the_policy_interface(model):
+    pol = NeuralPolicy(model)
+    assert isinstance(pol, Policy)
+    obs = observation()
+    pol.reset(obs)
+    v = pol.act(obs)
+    assert v.shape == (6,) and np.all(np.isfinite(v))
+    np.testing.assert_allclose(pol.last.v_norm, network_velocity(model, obs), rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("switch", [True, False])
+def test_hybrid_switch_branches(model, monkeypatch, switch):
+    monkeypatch.setattr(policy_module, "use_hybrid", lambda *a: switch)
+    pol = NeuralPolicy(model, focal_aware=True)
+    obs = observation(seed=3)
+    v = pol.act(obs)
+    v_real = denormalize_velocity(pol.last.v_norm, K_REAL, obs.d_star, K_canonical=Intrinsics.canonical(64))
+    np.testing.assert_allclose(pol.last.v_real, v_real, atol=1e-12)
+    assert pol.last.hybrid is switch
+    if switch:
+        # gravity centres: patch units at 64 px -> model pixels (x16) -> real pixels -> K^-1
+        px = np.stack([pol.last.xg_cur, pol.last.xg_des]) * 16 * np.array([320 / 64, 240 / 64])
+        xn = K_REAL.normalized(px)
+        expected = hybrid_velocity(inverse_pbvs(v_real), xn[0], xn[1], Z_des=obs.d_star)
+        assert not np.allclose(expected, v_real)
+    else:
+        expected = v_real
+    np.testing.assert_allclose(v, expected, atol=1e-12)
+
+
+def test_pbvs_only_and_focal_unaware(model):
+    obs = observation(seed=4)
+    pol = NeuralPolicy(model, hybrid=False, focal_aware=False)
+    v = pol.act(obs)
+    assert not pol.last.hybrid
+    expected = denormalize_velocity(pol.last.v_norm, K_REAL, obs.d_star, K_canonical=Intrinsics.canonical(64),
+                                    focal_aware=False)
+    np.testing.assert_allclose(v, expected, atol=1e-12)
+
+
+def test_gravity_centres_use_the_confidence_weights(model):
+    pol = NeuralPolicy(model)
+    obs = observation(seed=5)
+    pol.act(obs)
+    xy = np.array([[x + 0.5, y + 0.5] for y in range(4) for x in range(4)])
+    assert np.all((pol.last.xg_cur > xy.min(0)) & (pol.last.xg_cur < xy.max(0)))
+    # The image centre (2, 2 patches) is the principal point of this K: normalised (0, 0).
+    np.testing.assert_allclose(pol.patch_to_normalized(np.array([[2.0, 2.0]]), K_REAL), [[0.0, 0.0]], atol=1e-12)
+
+
+def test_bf16_autocast_policy(model):
+    v = NeuralPolicy(model, amp=True).act(observation(seed=6))
+    assert v.shape == (6,) and np.all(np.isfinite(v))
+
+
+def test_from_checkpoint(model, tmp_path):
+    path = save_model(model, tmp_path / "model.safetensors")
+    pol = NeuralPolicy.from_checkpoint(path, hybrid=False)
+    obs = observation(seed=7)
+    np.testing.assert_allclose(pol.act(obs), NeuralPolicy(model, hybrid=False).act(obs), atol=1e-12)
+    from_dir = NeuralPolicy.from_checkpoint(tmp_path, hybrid=False)  # a checkpoint directory
+    np.testing.assert_allclose(from_dir.act(obs), pol.act(obs), atol=1e-12)
+    with pytest.raises(UserError, match="no such model file"):
+        NeuralPolicy.from_checkpoint(tmp_path / "missing.safetensors")
+
+
+def test_truth_matches_model_reads_the_batch_matches_only():
+    """matches_from = "truth": S is the ground truth's bilinear spread, the images' content
+    does not enter S, and the closed-loop policy builds the matches from depth and poses."""
+    from cnsdata.geometry import look_at
+    from cnstrain.model.matching import bilinear_targets
+
+    torch.manual_seed(0)
+    net = CNSNet(ModelConfig(**TINY, matches_from="truth")).eval()
+    g = torch.Generator().manual_seed(1)
+    cur = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8, generator=g)
+    xy = torch.rand(2, 16, 2, generator=g) * 4
+    xy[0, 3] = float("nan")
+    with torch.no_grad():
+        out = net(cur, cur, xy)
+        q, seen = bilinear_targets(xy, (4, 4))
+        torch.testing.assert_close(out.scores, q * seen.unsqueeze(-1))
+        assert out.confidence[0, 3] == 0 and out.confidence[0, 2] == 1 and out.log_scores is None
+        with pytest.raises(ValueError, match="match_xy"):
+            net(cur, cur)
+    pol = NeuralPolicy(net)
+    assert pol.needs_depth
+    K = Intrinsics.canonical(64)
+    T = look_at(np.array([0.1, -0.1, 0.7]), np.zeros(3))
+    depth = np.full((64, 64), 0.7, dtype=np.float32)
+    img = np.zeros((64, 64, 3), np.uint8)
+    obs = Observation(img, img, K, 0.7, T, T)
+    obs.current_depth = obs.desired_depth = depth
+    v = pol.act(obs)
+    assert np.all(np.isfinite(v))
+    # Identical poses: every patch lands on its own centre.
+    m = pol._true_matches(obs)[0].numpy()
+    centres = np.array([[w + 0.5, h + 0.5] for h in range(4) for w in range(4)])
+    np.testing.assert_allclose(m, centres, atol=1e-4)
+    with pytest.raises(ValueError, match="depth"):
+        pol.act(Observation(img, img, K, 0.7, T, T))
+
+
+def test_teacher_forcing_mixes_the_true_matches_into_s():
+    from cnstrain.model.matching import true_score_matrix
+
+    torch.manual_seed(0)
+    net = CNSNet(ModelConfig(**TINY)).eval()
+    g = torch.Generator().manual_seed(2)
+    cur = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8, generator=g)
+    des = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8, generator=g)
+    xy = torch.rand(2, 16, 2, generator=g) * 4
+    xy[1, 5] = float("nan")
+    with torch.no_grad():
+        learned = net(cur, des)
+        full = net(cur, des, xy, teacher=1.0)
+        half = net(cur, des, xy, teacher=0.5)
+    S_true, seen = true_score_matrix(xy, (4, 4))
+    torch.testing.assert_close(full.scores[seen > 0], S_true[seen > 0])
+    torch.testing.assert_close(full.scores[1, 5], learned.scores[1, 5])  # unseen row: the learned one
+    torch.testing.assert_close(half.scores[0], 0.5 * S_true[0] + 0.5 * learned.scores[0])
+    torch.testing.assert_close(full.log_scores, learned.log_scores)  # the matching loss trains the learned S
+    assert not torch.allclose(full.log_norm, learned.log_norm)

@@ -1,0 +1,329 @@
+"""cnstrain fit: bit-exact resumption after SIGKILL, checkpoint atomicity, recipe errors, AMP."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from cnsdata.dataset.generate import generate
+from cnsdata.dataset.recipe import load_data_recipe
+from cnsdata.errors import ConfigError, UserError
+from cnstrain.checkpoint import complete_checkpoints, latest_checkpoint
+from cnstrain.recipe import load_train_recipe
+from cnstrain.train import fit, lr_at, read_metrics
+
+from netconfig import SMALL_NET  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY_P = ROOT / "recipes/train/tiny-P.toml"
+# A network small enough for tests: 32 px images (2 x 2 patches).
+SMALL = SMALL_NET
+
+
+@pytest.fixture(scope="module")
+def dataset(tiny32_dataset):
+    return tiny32_dataset  # conftest.py: 32 px, 2 shards of 8 samples, 4 a scene
+
+
+@pytest.fixture(scope="module")
+def depth_dataset(tmp_path_factory):
+    """The tiny dataset with 16-bit depth at every 2nd pixel: ground-truth matches."""
+    d = tmp_path_factory.mktemp("data") / "tiny-depth"
+    recipe = load_data_recipe(ROOT / "recipes/data/tiny.toml", {
+        "output": {"num_shards": 2, "samples_per_shard": 8, "samples_per_scene": 4, "store_depth": True,
+                   "depth_encoding": "16UC1", "depth_stride": 2},
+        "camera": {"width": 32, "height": 32}})
+    generate(recipe, d, progress=False)
+    return d
+
+
+def overrides(dataset, *extra):
+    return SMALL + [f'data.sources=[{{path="{dataset}"}}]', *extra]
+
+
+def cli(run_dir, sets):
+    cmd = [sys.executable, "-m", "cnstrain", "fit", str(TINY_P), "--run-dir", str(run_dir), "--no-progress"]
+    for s in sets:
+        cmd += ["--set", s]
+    return cmd
+
+
+def final_state(run_dir):
+    ckpt = latest_checkpoint(run_dir)
+    return load_file(str(ckpt / "model.safetensors")), torch.load(ckpt / "optimizer.pt", weights_only=True)
+
+
+def losses(run_dir):
+    return [(r["step"], r["loss"], r["loss_norm"], r["loss_dir"]) for r in read_metrics(run_dir) if "loss" in r]
+
+
+@pytest.mark.parametrize("workers, matching", [(0, False), (2, False), (2, True)])
+def test_killed_and_resumed_run_matches_an_uninterrupted_one(dataset, depth_dataset, tmp_path, workers, matching):
+    steps = 8
+    sets = overrides(depth_dataset if matching else dataset, f"train.steps={steps}", "train.checkpoint_every=1",
+                     f"data.workers={workers}",
+                     *(["loss.matching=1.0", "train.teacher_matches_steps=5"] if matching else []))
+    ref = tmp_path / "ref"
+    subprocess.run(cli(ref, sets), check=True, capture_output=True)
+    run = tmp_path / "run"
+    proc = subprocess.Popen(cli(run, sets), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not any(len(complete_checkpoints(run)) and latest_checkpoint(run).name >= "step-00000003" for _ in [0]):
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    killed_at = int(latest_checkpoint(run).name.split("-")[1])
+    assert 3 <= killed_at < steps
+    subprocess.run(cli(run, sets), check=True, capture_output=True)
+    assert losses(run) == losses(ref)
+    assert [s for s, *_ in losses(run)] == list(range(1, steps + 1))  # no duplicated rows
+    if matching:
+        match_terms = [r["loss_match"] for r in read_metrics(run) if "loss" in r]
+        assert match_terms == [r["loss_match"] for r in read_metrics(ref) if "loss" in r]
+        assert all(m > 0 for m in match_terms)
+    (w_run, o_run), (w_ref, o_ref) = final_state(run), final_state(ref)
+    assert w_run.keys() == w_ref.keys() and all(torch.equal(w_run[k], w_ref[k]) for k in w_ref)
+    for a, b in zip(o_run["state"].values(), o_ref["state"].values()):
+        assert all(torch.equal(a[k], b[k]) for k in b)
+
+
+def test_kill_during_checkpoint_writing_keeps_the_previous_one(dataset, tmp_path):
+    run = tmp_path / "run"
+    # A fresh process that dies (os._exit, no cleanup) in the middle of writing checkpoint 4.
+    script = f"""
+import os, sys, torch
+import cnstrain.checkpoint as ck
+from cnstrain.recipe import load_train_recipe
+from cnstrain.train import fit
+real = torch.save
+def dying_save(obj, path, *a, **k):
+    if "step-00000004" in str(path) and str(path).endswith("optimizer.pt"):
+        real(obj, path, *a, **k)
+        os._exit(9)
+    return real(obj, path, *a, **k)
+ck.torch.save = dying_save
+r = load_train_recipe({str(TINY_P)!r}, {overrides(dataset, 'train.steps=6', 'train.checkpoint_every=2')!r})
+fit(r, {str(run)!r}, progress=False)
+"""
+    p = subprocess.run([sys.executable, "-c", script], capture_output=True)
+    assert p.returncode == 9
+    assert latest_checkpoint(run).name == "step-00000002"
+    assert list((run / "checkpoints").glob(".tmp-*"))  # the half-written one is there, uncounted
+    # Resuming from it works and finishes the run.
+    subprocess.run(cli(run, overrides(dataset, "train.steps=6", "train.checkpoint_every=2")), check=True, capture_output=True)
+    assert latest_checkpoint(run).name == "step-00000006"
+    assert not list((run / "checkpoints").glob(".tmp-*"))
+
+
+def test_a_different_recipe_is_refused(dataset, tmp_path):
+    run = tmp_path / "run"
+    r = load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "train.checkpoint_every=2"))
+    fit(r, run, progress=False)
+    r2 = load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "train.checkpoint_every=2", "optim.lr=0.01", "model.width=64"))
+    with pytest.raises(UserError, match="differing keys: model.width, optim.lr"):
+        fit(r2, run, progress=False)
+
+
+@pytest.mark.parametrize(
+    "sets, words",
+    [
+        (["train.stpes=3"], ["unknown key 'train.stpes'"]),
+        (["train.amp='fp8'"], ["'train.amp'", "one of"]),
+        (["optim.lr=2.0"], ["optim.lr must be in (0, 1)"]),
+        (["model.representation='Q'"], ["representation"]),
+        (["data.sources=[]"], ["data.sources"]),
+    ],
+)
+def test_recipe_errors_name_the_key_and_the_file(sets, words):
+    with pytest.raises(ConfigError) as exc:
+        load_train_recipe(TINY_P, sets)
+    assert str(exc.value).startswith(str(TINY_P)) and all(w in str(exc.value) for w in words)
+
+
+def test_extends_inherits_and_cli_error_is_one_line(tmp_path):
+    r = load_train_recipe(ROOT / "recipes/train/tiny-S.toml")
+    assert r.model.representation == "S" and r.model.width == load_train_recipe(TINY_P).model.width
+    bad = tmp_path / "bad.toml"
+    bad.write_text('extends = "nowhere.toml"\n')
+    p = subprocess.run([sys.executable, "-m", "cnstrain", "fit", str(bad)], capture_output=True, text=True)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "nowhere.toml" in p.stderr
+
+
+def test_lr_schedule_is_warmup_then_cosine():
+    r = load_train_recipe(TINY_P, ["train.steps=100", "schedule.warmup_steps=10", "schedule.min_lr_ratio=0.1"])
+    lrs = [lr_at(s, r) for s in range(100)]
+    assert lrs[0] == pytest.approx(r.optim.lr / 10) and lrs[9] == pytest.approx(r.optim.lr)
+    assert all(a >= b for a, b in zip(lrs[9:], lrs[10:]))
+    assert lr_at(100, r) == pytest.approx(0.1 * r.optim.lr)
+
+
+def test_bf16_autocast_trains_on_the_cpu(dataset, tmp_path):
+    r = load_train_recipe(TINY_P, overrides(dataset, "train.steps=12", "train.amp='bf16'", "train.checkpoint_every=12", "optim.lr=0.003"))
+    fit(r, tmp_path / "run", progress=False)
+    rows = losses(tmp_path / "run")
+    assert all(torch.isfinite(torch.tensor(x[1])) for x in rows)
+    first, last = sum(x[1] for x in rows[:3]) / 3, sum(x[1] for x in rows[-3:]) / 3
+    assert last < first  # it learns (the 8 training samples are easy to fit)
+
+
+def test_fp16_needs_cuda(dataset, tmp_path):
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    r = load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "train.amp='fp16'"))
+    with pytest.raises(UserError, match="fp16"):
+        fit(r, tmp_path / "run", progress=False)
+
+
+def test_two_process_ddp_equals_one_process_with_the_global_batch(dataset, tmp_path):
+    # docs/training.md: R ranks with batch B read disjoint halves of each global batch of R*B
+    # samples and average gradients, so they train like one process with batch R*B (equal up
+    # to floating-point summation order).
+    common = overrides(dataset, "train.steps=3", "train.checkpoint_every=3")
+    one = tmp_path / "one"
+    subprocess.run(cli(one, common + ["train.batch_size=8"]), check=True, capture_output=True)
+    two = tmp_path / "two"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517", "-m", "cnstrain",
+           "fit", str(TINY_P), "--run-dir", str(two), "--no-progress"]
+    for s in common + ["train.batch_size=4"]:
+        cmd += ["--set", s]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    (w1, _), (w2, _) = final_state(one), final_state(two)
+    for k in w1:
+        torch.testing.assert_close(w2[k], w1[k], atol=2e-5, rtol=1e-4)
+    l1, l2 = losses(one), losses(two)
+    assert [s for s, *_ in l2] == [1, 2, 3]  # rank 0 alone writes the log, once per step
+    for a, b in zip(l1, l2):
+        assert a[1] == pytest.approx(b[1], rel=1e-4)
+
+
+def test_init_from_starts_from_the_given_weights_and_resumes_from_its_own(dataset, tmp_path):
+    src = tmp_path / "src"
+    fit(load_train_recipe(TINY_P, overrides(dataset, "train.steps=3", "train.checkpoint_every=3")), src, progress=False)
+    r = load_train_recipe(TINY_P, overrides(dataset, "train.steps=4", "train.checkpoint_every=2", f"train.init_from='{src}'"))
+    run = tmp_path / "run"
+    fit(r, run, progress=False)
+    start = load_file(str(run / "checkpoints/step-00000000/model.safetensors"))
+    w_src = load_file(str(latest_checkpoint(src) / "model.safetensors"))
+    assert start.keys() == w_src.keys() and all(torch.equal(start[k], w_src[k]) for k in w_src)
+    # A fresh initialisation from the same seed differs (the weights really came from src).
+    fresh = tmp_path / "fresh"
+    fit(load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "train.checkpoint_every=2")), fresh, progress=False)
+    assert not all(torch.equal(load_file(str(latest_checkpoint(fresh) / "model.safetensors"))[k], w_src[k]) for k in w_src)
+
+
+def test_init_from_that_does_not_fit_is_one_user_error(dataset, tmp_path):
+    src = tmp_path / "src"
+    fit(load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "train.checkpoint_every=1")), src, progress=False)
+    other = load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "model.controller_width=16", f"train.init_from='{src}'"))
+    with pytest.raises(UserError, match="init_from"):
+        fit(other, tmp_path / "run", progress=False)
+    missing = load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", f"train.init_from='{tmp_path / 'nope'}'"))
+    with pytest.raises(UserError, match="nope"):
+        fit(missing, tmp_path / "run2", progress=False)
+
+
+def test_wall_clock_budget_stops_early_with_a_checkpoint_and_stays_stopped(dataset, tmp_path):
+    r = load_train_recipe(TINY_P, overrides(dataset, "train.steps=100000", "train.checkpoint_every=1000", "train.max_minutes=0.002"))
+    run = tmp_path / "run"
+    out = fit(r, run, progress=False)
+    assert 1 <= out["step"] < 100000
+    assert latest_checkpoint(run).name == f"step-{out['step']:08d}"
+    assert losses(run)[-1][0] == out["step"]  # the last step is logged
+    again = fit(r, run, progress=False)
+    assert again["step"] == out["step"] and again.get("resumed")
+
+
+def test_a_run_started_before_a_key_existed_resumes(dataset, tmp_path):
+    import json
+
+    r = load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "train.checkpoint_every=2"))
+    run = tmp_path / "run"
+    fit(r, run, progress=False)
+    stored = json.loads((run / "recipe.json").read_text())
+    del stored["train"]["max_minutes"], stored["train"]["init_from"]  # as an older version wrote it
+    (run / "recipe.json").write_text(json.dumps(stored))
+    assert fit(r, run, progress=False)["resumed"]  # same recipe: nothing to do, no refusal
+    other = load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "train.checkpoint_every=2", "train.max_minutes=5"))
+    with pytest.raises(UserError, match="train.max_minutes"):
+        fit(other, run, progress=False)
+
+
+def test_cnstrain_val_gives_the_val_loss_fit_logged(dataset, tmp_path):
+    import json
+
+    sets = overrides(dataset, "train.steps=4", "train.checkpoint_every=4", "train.val_every=4", "train.val_batches=2")
+    run = tmp_path / "run"
+    fit(load_train_recipe(TINY_P, sets), run, progress=False)
+    logged = [r for r in read_metrics(run) if "val_loss" in r][-1]
+    cmd = [sys.executable, "-m", "cnstrain", "val", str(TINY_P), str(run), "--json"]
+    for s in sets:
+        cmd += ["--set", s]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    row = json.loads(out.strip().splitlines()[-1])
+    assert row["weights"].endswith("step-00000004/model.safetensors")
+    for k in ("val_loss", "val_loss_norm", "val_loss_dir"):
+        assert abs(row[k] - logged[k]) < 1e-6
+    bad = subprocess.run(cmd[:5] + [str(tmp_path / "nope")] + cmd[6:], capture_output=True, text=True)
+    assert bad.returncode != 0 and str(tmp_path / "nope") in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_constant_baseline_against_a_direct_computation(dataset):
+    import numpy as np
+
+    from cnsdata.dataset.shards import read_shard
+    from cnstrain.val import constant_baseline
+
+    recipe = load_train_recipe(TINY_P, overrides(dataset, "train.val_batches=1"))
+    got = constant_baseline(recipe)
+    samples = [s for p in sorted((dataset / "shards").glob("*.mcap")) for s in read_shard(p, decode_images=False)]
+    train = np.array([s.label for s in samples if s.split == "train"])
+    unit = train / np.linalg.norm(train, axis=1, keepdims=True)
+    mean = unit.sum(axis=0) / np.linalg.norm(unit.sum(axis=0))
+    np.testing.assert_allclose(got["direction"], mean, atol=1e-9)
+    val = np.array([s.label for s in samples if s.split == "val"])[: recipe.train.batch_size]
+    want = np.mean(1.0 - val @ mean / np.linalg.norm(val, axis=1))
+    assert abs(got["val_loss_dir"] - want) < 1e-6
+
+
+def test_validation_reports_match_accuracy_with_depth(dataset, depth_dataset, tmp_path):
+    sets = overrides(depth_dataset, "train.steps=2", "train.checkpoint_every=2", "train.val_every=2",
+                     "train.val_batches=2", "data.matches=true")
+    run = tmp_path / "run"
+    fit(load_train_recipe(TINY_P, sets), run, progress=False)
+    val = [r for r in read_metrics(run) if "val_loss" in r][-1]
+    assert 0.0 <= val["val_match_acc"] <= 1.0 and val["val_loss_match"] > 0
+    no_depth = tmp_path / "no-depth"
+    with pytest.raises(UserError, match="store_depth"):
+        fit(load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "loss.matching=1.0")), no_depth, progress=False)
+
+
+def test_export_writes_a_loadable_half_size_policy_with_its_card(dataset, tmp_path):
+    import json
+
+    from cnstrain.export import export_policy
+    from cnstrain.model import load_model
+
+    sets = overrides(dataset, "train.steps=2", "train.checkpoint_every=2", "train.val_every=2", "train.val_batches=1")
+    run = tmp_path / "run"
+    fit(load_train_recipe(TINY_P, sets), run, progress=False)
+    out = export_policy(run, tmp_path / "policy")
+    card = json.loads((out / "card.json").read_text())
+    assert card["step"] == 2 and card["weights_dtype"] == "float16" and card["validation"]["step"] == 2
+    assert card["data"][0]["recipe_hash"] == json.loads((dataset / "dataset.json").read_text())["recipe_hash"]
+    full, half = load_model(latest_checkpoint(run) / "model.safetensors"), load_model(out / "model.safetensors")
+    assert (out / "model.safetensors").stat().st_size < 0.6 * (latest_checkpoint(run) / "model.safetensors").stat().st_size
+    g = torch.Generator().manual_seed(0)
+    img = torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.uint8, generator=g)
+    with torch.no_grad():
+        a, b = full(img, img.flip(-1)).velocity(), half(img, img.flip(-1)).velocity()
+    assert torch.allclose(a, b, rtol=2e-2, atol=2e-3)
+    with pytest.raises(UserError, match="results.json"):
+        export_policy(run, tmp_path / "p2", results=[str(tmp_path)])
