@@ -201,7 +201,7 @@ class DaggerConfig:
     whether, and the ``cnstrain dagger`` command line they run
     (:func:`cnstrain.train.collectors.collector_command`). How they roll out (beta schedule,
     episode length, gain, thresholds) is the ``[dagger]`` table of the data recipe named here,
-    :class:`cnsdata.dagger.DaggerSettings`; the two tables share no field."""
+    :class:`cnsdata.dataset.dagger.DaggerSettings`; the two tables share no field."""
 
     enabled: bool = False
     out: str = ""

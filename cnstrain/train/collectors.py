@@ -39,7 +39,7 @@ def trainer_threads(recipe: TrainRecipe, device: torch.device) -> int:
 def prepare_dagger(recipe: TrainRecipe) -> None:
     """Create the DAgger dataset's (empty) manifest, so the loader can list the live source
     before the first shard arrives. ``dagger.out`` must be a live ``[[data.sources]]`` entry."""
-    from cnsdata.dagger import ensure_manifest, load_dagger_recipe
+    from cnsdata.dataset.dagger import ensure_manifest, load_dagger_recipe
 
     dg = recipe.dagger
     if not any(Path(s.path).resolve() == Path(dg.out).resolve() and s.live for s in recipe.data.sources):
