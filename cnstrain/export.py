@@ -58,7 +58,11 @@ def _stages(recipe: dict) -> list[dict]:
     return chain
 
 
-def export_policy(run: str | Path, out: str | Path, results: list[str] = (), half: bool = True) -> Path:
+def export_policy(run: str | Path, out: str | Path, results: list[str] = (), half: bool = True, arrive: float = 0.0) -> Path:
+    """Write the run's latest weights (fp16 unless ``half`` is False), its recipe and a card;
+    ``arrive`` (> 0) is the policy's arrival threshold, kept in the card where
+    :meth:`cnstrain.policy.NeuralPolicy.from_checkpoint` reads it (``cnstrain val --arrival``
+    suggests one)."""
     import torch
 
     from cnsdata.config import recipe_hash
@@ -104,6 +108,8 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
         "stages": _stages(recipe),
         "closed_loop": closed,
     }
+    if arrive:
+        card["arrive"] = float(arrive)
     atomic_write_bytes(out / "recipe.json", (json.dumps(recipe, indent=1, sort_keys=True) + "\n").encode())
     atomic_write_bytes(out / "card.json", (json.dumps(card, indent=1, sort_keys=True) + "\n").encode())
     return out
@@ -114,9 +120,13 @@ def configure_parser(p) -> None:
     p.add_argument("--out", required=True, help="folder to write model.safetensors, recipe.json and card.json to")
     p.add_argument("--results", nargs="*", default=[], metavar="DIR", help="cnstrain eval output folders to summarise")
     p.add_argument("--fp32", action="store_true", help="keep fp32 weights (default: fp16, half the size)")
+    p.add_argument("--arrive", type=float, default=0.0, metavar="SPEED",
+                   help="the policy's arrival threshold, stored in card.json (see cnstrain val --arrival)")
 
 
 def run(args) -> int:
-    out = export_policy(args.run, args.out, args.results, half=not args.fp32)
+    if not 0.0 <= args.arrive < 10.0:
+        raise UserError(f"--arrive must be in [0, 10), got {args.arrive}")
+    out = export_policy(args.run, args.out, args.results, half=not args.fp32, arrive=args.arrive)
     print(f"cnstrain export: wrote {out}/model.safetensors, recipe.json and card.json")
     return 0

@@ -31,6 +31,7 @@ from cnsdata.geometry import (
     use_hybrid,
 )
 from cnsdata.control.policy import Observation
+from cnsdata.errors import UserError
 
 from .model import CNSNet, load_model
 from .model.rope import patch_positions
@@ -54,19 +55,38 @@ class StepInfo:
     """(6,) the returned velocity."""
 
 
+def card_arrive(weights: Path) -> float:
+    """The arrival threshold in the ``card.json`` beside ``weights`` (0 without a card or key)."""
+    import json
+
+    card = Path(weights).parent / "card.json"
+    if not card.is_file():
+        return 0.0
+    try:
+        return float(json.loads(card.read_text()).get("arrive", 0.0))
+    except (ValueError, TypeError, AttributeError):
+        raise UserError("card.json: not a policy card (bad JSON or arrive value)", card) from None
+
+
 class NeuralPolicy:
     """A trained :class:`CNSNet` acting through the Policy interface.
 
     ``hybrid``: use the hybrid/PBVS switch (False: always PBVS, the paper's Table I row 7);
     ``focal_aware``: denormalise for the real focal length (False: scene scale only, rows 5-6);
-    ``amp``: run the network under bf16 autocast.
+    ``amp``: run the network under bf16 autocast;
+    ``arrive``: command zero once the network's predicted normalised speed sigma(l) (its
+    estimate of the unit-world distance to the goal, |v*|) is below this: the policy judges
+    itself arrived and holds still, so the loop's stop rule can end the episode (0: off).
     """
 
     def __init__(self, model: CNSNet, hybrid: bool = True, focal_aware: bool = True,
-                 device: str | torch.device = "cpu", amp: bool = False, name: str = "cnsv2"):
+                 device: str | torch.device = "cpu", amp: bool = False, name: str = "cnsv2", arrive: float = 0.0):
         self.model = model.to(device).eval()
         self.device = torch.device(device)
         self.hybrid, self.focal_aware, self.amp, self.name = hybrid, focal_aware, amp, name
+        if not 0.0 <= arrive < 10.0:
+            raise ValueError(f"arrive must be in [0, 10), got {arrive}")
+        self.arrive = float(arrive)
         self.size = model.config.image_size
         self.patch = model.config.patch
         self.last: StepInfo | None = None
@@ -78,10 +98,14 @@ class NeuralPolicy:
     def from_checkpoint(cls, path: str | Path, **kwargs) -> "NeuralPolicy":
         """A policy from a model saved by :func:`cnstrain.model.save_model`: the .safetensors
         file, or a directory holding ``model.safetensors`` (a training checkpoint). UserError if
-        it is missing or does not fit. ``kwargs`` go to the constructor."""
+        it is missing or does not fit. ``kwargs`` go to the constructor; without ``arrive`` (or
+        with None) the exported policy's own threshold is used (``card.json`` beside the weights,
+        written by ``cnstrain export --arrive``; 0 without one)."""
         path = Path(path)
         if path.is_dir():
             path = path / "model.safetensors"
+        if kwargs.get("arrive") is None:
+            kwargs["arrive"] = card_arrive(path)
         return cls(load_model(path, kwargs.get("device", "cpu")), **kwargs)
 
     def _tensor(self, rgb: np.ndarray) -> torch.Tensor:
@@ -134,6 +158,8 @@ class NeuralPolicy:
             v = hybrid_velocity(T_des_cur, xn_c, xn_d, Z_des=obs.d_star)
         else:
             v = v_real
+        if self.arrive and float(np.linalg.norm(v_norm)) < self.arrive:
+            v = np.zeros(6)
         self.last = StepInfo(v_norm, v_real, xg_c, xg_d, hybrid, v)
         return v
 

@@ -38,6 +38,46 @@ def val_losses(recipe_path: str, weights: list[str], overrides: list[str] = ()) 
     return out
 
 
+ARRIVE_GRID = (0.01, 0.02, 0.03, 0.05, 0.07, 0.1, 0.15)
+"""Candidate arrival thresholds (normalised speed) that ``--arrival`` scores."""
+ARRIVE_PRECISION = 0.95
+"""The suggested threshold is the largest candidate whose stops are inside the tolerance this often."""
+
+
+@torch.no_grad()
+def arrival_table(model, recipe, translation: float = 0.1, rotation_deg: float = 10.0) -> dict:
+    """How well the predicted normalised speed sigma(l) tells "arrived": on the validation
+    batches, for each threshold of ARRIVE_GRID, the share of pairs predicted below it, the
+    precision (share of those inside the success tolerance: |nu*| < ``translation``, the
+    translation error over d*, and |omega*| < ``rotation_deg``, from the label) and the recall
+    (share of pairs inside the tolerance predicted below it); ``suggested``: the largest
+    threshold with precision >= ARRIVE_PRECISION and at least one pair below it (0: none), the
+    value for ``cnstrain eval --arrive`` / ``cnstrain export --arrive``."""
+    import numpy as np
+
+    it = Streams(recipe, 0, 1).val_iter()
+    if it is None:
+        raise UserError("the recipe's data sources have no val samples")
+    model.eval()
+    speeds, labels = [], []
+    for i, b in enumerate(it):
+        if i >= recipe.train.val_batches:
+            break
+        speeds.append(model(b["current"], b["desired"], b.get("match_xy")).velocity().norm(dim=-1).double().numpy())
+        labels.append(b["label"].double().numpy())
+    s, v = np.concatenate(speeds), np.concatenate(labels)
+    inside = (np.linalg.norm(v[:, :3], axis=1) < translation) & (np.linalg.norm(v[:, 3:], axis=1) < np.deg2rad(rotation_deg))
+    rows, suggested = [], 0.0
+    for tau in ARRIVE_GRID:
+        below = s < tau
+        precision = float(inside[below].mean()) if below.any() else float("nan")
+        recall = float(below[inside].mean()) if inside.any() else float("nan")
+        rows.append({"arrive": tau, "below": float(below.mean()), "precision": precision, "recall": recall})
+        if below.any() and precision >= ARRIVE_PRECISION:
+            suggested = tau
+    return {"pairs": int(len(s)), "inside": float(inside.mean()), "thresholds": rows, "suggested": suggested}
+
+
 def constant_baseline(recipe) -> dict:
     """The best constant prediction and its validation terms, on the batches ``val`` reads.
 
@@ -99,6 +139,9 @@ def configure_parser(p) -> None:
     p.add_argument("--constant", action="store_true",
                    help="also score the best constant prediction (fitted on the train split) on the same batches")
     add_set_argument(p)
+    p.add_argument("--arrival", action="store_true",
+                   help="also score the predicted speed as an arrival test (precision and recall of "
+                        "'below a threshold' against the success tolerance) and suggest --arrive")
     p.add_argument("--json", action="store_true", help="one JSON object per line")
 
 
@@ -106,6 +149,10 @@ def run(args) -> int:
     if not args.weights and not args.constant:
         raise UserError("name at least one set of weights, or --constant")
     rows = val_losses(args.recipe, args.weights, args.set) if args.weights else []
+    if args.arrival:
+        recipe = load_train_recipe(args.recipe, list(args.set))
+        for row in rows:
+            row["arrival"] = arrival_table(load_model(row["weights"]), recipe)
     if args.constant:
         rows.append(constant_baseline(load_train_recipe(args.recipe, list(args.set))))
     for row in rows:
@@ -115,4 +162,10 @@ def run(args) -> int:
             extra = f", match accuracy {row['val_match_acc']:.3f}" if "val_match_acc" in row else ""
             print(f"{row['weights']}: val_loss {row['val_loss']:.4f} (norm {row['val_loss_norm']:.4f}, "
                   f"dir {row['val_loss_dir']:.4f}{extra})")
+            if "arrival" in row:
+                a = row["arrival"]
+                print(f"  arrival on {a['pairs']} pairs ({a['inside']:.3f} inside the tolerance):")
+                for t in a["thresholds"]:
+                    print(f"    speed < {t['arrive']:<5g} {t['below']:.3f} of pairs, precision {t['precision']:.3f}, recall {t['recall']:.3f}")
+                print(f"  suggested --arrive {a['suggested']:g}")
     return 0

@@ -14,6 +14,7 @@ See docs/benchmark.md.
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 from cnsdata.config import add_set_argument
@@ -41,6 +42,10 @@ def configure_parser(p) -> None:
     p.add_argument("--no-hybrid", action="store_true", help="neural policy: PBVS only (Table I row 7)")
     p.add_argument("--focal-unaware", action="store_true",
                    help="neural policy / canonical-oracle: no denormalisation (d* = 1, no focal correction)")
+    p.add_argument("--arrive", type=float, default=None, metavar="SPEED",
+                   help="neural policy: command zero once the predicted normalised speed is below SPEED "
+                        "(the network judges itself arrived; 0: off; default: the exported policy's own, "
+                        "from its card.json, else off)")
     p.add_argument("--kalman", action="store_true", help="smooth the commanded velocity with a Kalman filter")
     p.add_argument("--kalman-q", type=float, default=1.0, help="Kalman process noise (unit-world (1/s^2)^2)")
     p.add_argument("--kalman-r", type=float, default=1e-3, help="Kalman measurement noise (unit-world (1/s)^2)")
@@ -68,6 +73,12 @@ def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path 
     if spec.neural:
         import os
 
+        from cnstrain.policy import card_arrive
+
+        if spec.arrive is None:  # the exported policy's own threshold (0 without a card)
+            spec = dataclasses.replace(spec, arrive=card_arrive(Path(spec.policy)))
+            opts["arrive"] = spec.arrive
+
         opts_threads = max(1, (os.cpu_count() or 1) // max(1, workers))
         spec = make_spec(policy, **dict(opts, torch_threads=opts_threads))
     n = len(b.episodes) if episodes is None else max(0, min(episodes, len(b.episodes)))
@@ -75,11 +86,11 @@ def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path 
         raise UserError("no episode to run (--episodes must be at least 1)")
     loop = b.recipe.loop
     if max_steps is not None:
-        import dataclasses
-
         loop = dataclasses.replace(loop, max_steps=max_steps)
     results = evaluate(spec, b, workers, loop=loop, episodes=list(range(n)), progress=progress)
     options_out = {"hybrid": spec.hybrid, "focal_aware": spec.focal_aware, "kalman": spec.kalman}
+    if spec.neural and spec.arrive:
+        options_out["arrive"] = spec.arrive
     if spec.kalman:
         options_out.update(kalman_q=spec.kalman_q, kalman_r=spec.kalman_r)
     res = build_results(label or spec.label(), spec.policy, b, results, options_out, loop)
@@ -115,13 +126,15 @@ def run(args) -> int:
         raise UserError("--workers must be at least 1")
     if args.episodes is not None and args.episodes < 1:
         raise UserError("--episodes must be at least 1")
+    if args.arrive is not None and not 0.0 <= args.arrive < 10.0:
+        raise UserError(f"--arrive must be in [0, 10), got {args.arrive}")
     if args.max_steps is not None and args.max_steps < 1:
         raise UserError("--max-steps must be at least 1")
     bench = load_benchmark(args.bench, progress=not args.no_progress, sets=args.set)
     res = evaluate_policy(policy, bench, args.out, args.workers, args.episodes, plots=not args.no_plots,
                           progress=not args.no_progress, label=args.label, max_steps=args.max_steps, hybrid=not args.no_hybrid,
                           focal_aware=not args.focal_unaware, kalman=args.kalman, kalman_q=args.kalman_q,
-                          kalman_r=args.kalman_r, device=args.device)
+                          kalman_r=args.kalman_r, device=args.device, arrive=args.arrive)
     s = res["summary"]
     print(f"cnstrain eval: {res['label']} on {res['bench']['name']}: SR {sr_text(s)}, "
           f"TE {pm(s['te_mm']['success'])} mm, RE {pm(s['re_deg']['success'])} deg (successes); "

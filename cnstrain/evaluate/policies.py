@@ -37,6 +37,9 @@ class PolicySpec:
     kalman: bool = False
     kalman_q: float = 1.0
     kalman_r: float = 1e-3
+    arrive: float | None = None
+    """Neural policy: command zero once its predicted normalised speed is below this (0: off;
+    None: the exported policy's own threshold, from its card.json)."""
     dt: float = 1.0 / 50.0
     device: str = "cpu"
     torch_threads: int = 1
@@ -60,6 +63,8 @@ class PolicySpec:
             extra.append("unaware")
         if self.kalman:
             extra.append("Kalman")
+        if self.neural and self.arrive:
+            extra.append(f"arrive {self.arrive:g}")
         return base + (f" ({', '.join(extra)})" if extra else "")
 
 
@@ -101,7 +106,7 @@ def build_policy(spec: PolicySpec):
 
         torch.set_num_threads(max(1, spec.torch_threads))
         policy = NeuralPolicy.from_checkpoint(spec.policy, hybrid=spec.hybrid, focal_aware=spec.focal_aware,
-                                              device=spec.device)
+                                              device=spec.device, arrive=spec.arrive)
     if spec.kalman:
         from .smoothing import KalmanSmoothed
 

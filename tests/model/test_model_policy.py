@@ -46,6 +46,17 @@ def test_acts_through_the_policy_interface(model):
     np.testing.assert_allclose(pol.last.v_norm, network_velocity(model, obs), rtol=1e-5, atol=1e-7)
 
 
+def test_arrive_holds_still_below_the_predicted_speed_and_only_there(model):
+    obs = observation(seed=3)
+    speed = float(np.linalg.norm(network_velocity(model, obs)))
+    moving = NeuralPolicy(model, arrive=speed * 0.99).act(obs)
+    np.testing.assert_allclose(moving, NeuralPolicy(model).act(obs), atol=1e-12)
+    assert np.linalg.norm(moving) > 0
+    assert np.array_equal(NeuralPolicy(model, arrive=speed * 1.01).act(obs), np.zeros(6))
+    with pytest.raises(ValueError, match="arrive"):
+        NeuralPolicy(model, arrive=-1.0)
+
+
 @pytest.mark.parametrize("switch", [True, False])
 def test_hybrid_switch_branches(model, monkeypatch, switch):
     monkeypatch.setattr(policy_module, "use_hybrid", lambda *a: switch)

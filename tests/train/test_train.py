@@ -275,6 +275,40 @@ def test_cnstrain_val_gives_the_val_loss_fit_logged(dataset, tmp_path):
     assert bad.returncode != 0 and str(tmp_path / "nope") in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
 
 
+def test_arrival_table_against_a_direct_computation(dataset, tmp_path):
+    """cnstrain val --arrival: precision / recall of "predicted speed below t" against the
+    labels' success tolerance, recomputed here from the model's outputs on the same batches."""
+    import numpy as np
+
+    from cnstrain.model import load_model
+    from cnstrain.train import Streams
+    from cnstrain.val import ARRIVE_GRID, arrival_table
+
+    sets = overrides(dataset, "train.steps=2", "train.checkpoint_every=2", "train.val_batches=2")
+    run = tmp_path / "run"
+    recipe = load_train_recipe(TINY_P, sets)
+    fit(recipe, run, progress=False)
+    model = load_model(latest_checkpoint(run) / "model.safetensors")
+    got = arrival_table(model, recipe, translation=0.5, rotation_deg=30.0)
+    s, v = [], []
+    with torch.no_grad():
+        for i, b in enumerate(Streams(recipe, 0, 1).val_iter()):
+            if i >= 2:
+                break
+            s.append(model(b["current"], b["desired"]).velocity().norm(dim=-1).numpy())
+            v.append(b["label"].numpy())
+    s, v = np.concatenate(s), np.concatenate(v)
+    inside = (np.linalg.norm(v[:, :3], axis=1) < 0.5) & (np.linalg.norm(v[:, 3:], axis=1) < np.deg2rad(30))
+    assert got["pairs"] == len(s) and got["inside"] == pytest.approx(inside.mean())
+    for row, tau in zip(got["thresholds"], ARRIVE_GRID):
+        below = s < tau
+        assert row["below"] == pytest.approx(below.mean())
+        if below.any():
+            assert row["precision"] == pytest.approx(inside[below].mean())
+    ok = [r["arrive"] for r in got["thresholds"] if r["below"] > 0 and r["precision"] >= 0.95]
+    assert got["suggested"] == (max(ok) if ok else 0.0)
+
+
 def test_constant_baseline_against_a_direct_computation(dataset):
     import numpy as np
 
@@ -327,3 +361,15 @@ def test_export_writes_a_loadable_half_size_policy_with_its_card(dataset, tmp_pa
     assert torch.allclose(a, b, rtol=2e-2, atol=2e-3)
     with pytest.raises(UserError, match="results.json"):
         export_policy(run, tmp_path / "p2", results=[str(tmp_path)])
+    # The arrival threshold travels with the policy: its card holds it, the policy reads it
+    # unless told otherwise; a policy without one has none.
+    from cnstrain.policy import NeuralPolicy
+
+    with_arrive = export_policy(run, tmp_path / "p3", arrive=0.05)
+    assert json.loads((with_arrive / "card.json").read_text())["arrive"] == 0.05
+    assert NeuralPolicy.from_checkpoint(with_arrive).arrive == 0.05
+    assert NeuralPolicy.from_checkpoint(with_arrive, arrive=0.0).arrive == 0.0
+    assert "arrive" not in card and NeuralPolicy.from_checkpoint(out).arrive == 0.0
+    (tmp_path / "p3" / "card.json").write_text("{not json")
+    with pytest.raises(UserError, match="card.json"):
+        NeuralPolicy.from_checkpoint(with_arrive)
