@@ -39,22 +39,34 @@ def _data_sources(recipe: dict) -> list[dict]:
 
 
 def _stages(recipe: dict) -> list[dict]:
-    """The init_from chain: each earlier run's name, step and recipe hash."""
+    """The init_from chain: each earlier run's name, recipe hash and weights, with the runs its
+    ``init_modules`` took parts from (``modules``: module -> that run's stage entry)."""
     from cnsdata.config import recipe_hash
 
     from .checkpoint import model_file
 
-    chain, src = [], recipe["train"].get("init_from", "")
-    while src:
-        run = Path(src)
-        rj = run / "recipe.json"
+    def stage(src: str) -> tuple[dict, dict | None]:
+        rj = Path(src) / "recipe.json"
         if not rj.is_file():
-            chain.append({"init_from": src})
-            break
+            return {"init_from": src}, None
         r = json.loads(rj.read_text())
-        chain.append({"run": str(run), "name": r.get("name"), "recipe_hash": recipe_hash(r),
-                      "weights": str(model_file(run))})
+        return {"run": src, "name": r.get("name"), "recipe_hash": recipe_hash(r), "weights": str(model_file(src))}, r
+
+    chain, r = [], recipe
+    while r is not None:
+        parts = {}
+        for entry in r["train"].get("init_modules", []):
+            name, _, src = (x.strip() for x in entry.partition("="))
+            parts[name] = stage(src)[0]
+        if parts and chain:
+            chain[-1]["modules"] = parts
+        elif parts:
+            chain.append({"modules": parts})
         src = r["train"].get("init_from", "")
+        if not src:
+            break
+        entry, r = stage(src)
+        chain.append(entry)
     return chain
 
 
