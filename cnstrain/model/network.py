@@ -1,7 +1,8 @@
 """CNSNet: the whole policy network, stage by stage (paper, Fig. 2; shapes in docs/model.md).
 
     uint8 images -> normalise -> (1) coarse features (ViT) -> (2) matching transformer
-    -> (3) score matrix S + dual-softmax confidence -> (4) representation P | S | M
+    -> (3) score matrix S + dual-softmax confidence [-> (3b) refined matches, model.refine]
+    -> (4) representation P | S | M
     -> (5) fine CNN features, fused by convolutions -> (6) controller -> (log-norm, direction)
 """
 
