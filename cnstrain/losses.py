@@ -8,6 +8,7 @@ import torch.nn.functional as F
 
 from .model.matching import bilinear_targets
 from .model.network import ServoOutput
+from .model.refine import argmax_centres
 from .model.velocity import sigma_inv
 
 
@@ -57,30 +58,22 @@ def matching_loss(pred: ServoOutput, match_xy: torch.Tensor, target: str = "cell
         return (per_patch * w).sum() / w.sum().clamp_min(1.0)
 
 
+def in_window(pred: ServoOutput, match_xy: torch.Tensor, radius_patches: float = 1.0) -> torch.Tensor:
+    """[B, N] bool: seen patches whose true landing point lies within ``radius_patches`` of
+    the coarse match (the centre of the argmax of the learned S, not a teacher's mix) along
+    both axes: those the refiner can reach, where its loss and error are taken."""
+    S = pred.log_scores if pred.log_scores is not None else pred.scores
+    centre = argmax_centres(S, pred.grid)
+    seen = torch.isfinite(match_xy).all(dim=-1)
+    return seen & ((centre - torch.nan_to_num(match_xy, nan=0.0)).abs() <= radius_patches).all(dim=-1)
+
+
 @torch.no_grad()
 def match_accuracy(pred: ServoOutput, match_xy: torch.Tensor) -> tuple[float, int]:
     """(share of seen current patches whose best desired patch (argmax of S) has its centre
     within one patch of the true landing point along both axes, number of seen patches)."""
-    H16, W16 = pred.grid
-    seen = torch.isfinite(match_xy).all(dim=-1)
-    S = pred.log_scores if pred.log_scores is not None else pred.scores  # the learned S, not a teacher's mix
-    best = S.argmax(dim=-1)  # [B, N]
-    centre = torch.stack([(best % W16).float() + 0.5, (best // W16).float() + 0.5], dim=-1)
-    close = ((centre - torch.nan_to_num(match_xy, nan=0.0)).abs() <= 1.0).all(dim=-1) & seen
-    n = int(seen.sum())
-    return (float(close.sum()) / n if n else float("nan")), n
-
-
-def in_window(pred: ServoOutput, match_xy: torch.Tensor, radius_patches: float = 1.0) -> torch.Tensor:
-    """[B, N] bool: seen patches whose true landing point lies within ``radius_patches`` of
-    the coarse match (the argmax of the learned S) along both axes: those the refiner can
-    reach, where its loss and error are taken."""
-    H16, W16 = pred.grid
-    S = pred.log_scores if pred.log_scores is not None else pred.scores
-    best = S.argmax(dim=-1)
-    centre = torch.stack([(best % W16).float() + 0.5, (best // W16).float() + 0.5], dim=-1)
-    seen = torch.isfinite(match_xy).all(dim=-1)
-    return seen & ((centre - torch.nan_to_num(match_xy, nan=0.0)).abs() <= radius_patches).all(dim=-1)
+    n = int(torch.isfinite(match_xy).all(dim=-1).sum())
+    return (float(in_window(pred, match_xy).sum()) / n if n else float("nan")), n
 
 
 def refine_loss(pred: ServoOutput, match_xy: torch.Tensor) -> torch.Tensor:

@@ -16,6 +16,7 @@ hashes), which is why it is not one field of one shape.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 from ..geometry import Intrinsics
@@ -25,7 +26,7 @@ MIN_FOCAL_SCALE, MAX_FOCAL_SCALE = 0.1, 10.0
 
 
 @dataclass(frozen=True)
-class Camera:
+class Camera(ABC):
     """The camera that renders both images of a pair (principal point at the image centre)."""
 
     width: int = 128
@@ -42,14 +43,14 @@ class Camera:
                              f"got {self.focal_scale}")
 
     @property
+    @abstractmethod
     def focal_range(self) -> tuple[float, float]:
-        """(low, high) of the focal scales this camera takes (subclasses say how they store it)."""
-        raise NotImplementedError
+        """(low, high) of the focal scales this camera takes (each subclass says how it stores them)."""
 
     @property
+    @abstractmethod
     def nominal_focal_scale(self) -> float:
         """The focal scale :meth:`intrinsics` uses when given none."""
-        raise NotImplementedError
 
     def intrinsics(self, focal_scale: float | None = None) -> Intrinsics:
         """K with f = width * ``focal_scale`` (default :attr:`nominal_focal_scale`), centred."""

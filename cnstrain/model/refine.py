@@ -23,6 +23,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .fine import _conv
+from .rope import patch_positions
 
 
 class FineMatcher(nn.Module):
@@ -64,16 +65,10 @@ class FineMatcher(nn.Module):
         B, N = coarse_xy.shape[:2]
         coarse = coarse_xy.detach().float()
         with torch.no_grad():
-            pair = torch.cat([self.crops(cur, patch_centres(grid, cur.device).expand(B, -1, -1), grid),
+            pair = torch.cat([self.crops(cur, patch_positions(*grid, cur.device).expand(B, -1, -1), grid),
                               self.crops(des, coarse, grid)], dim=2)  # [B, N, 6, c, c]
         d = self.net(pair.reshape(B * N, *pair.shape[2:]))
         return coarse + d.view(B, N, 2).float()
-
-
-def patch_centres(grid: tuple[int, int], device=None) -> torch.Tensor:
-    """Centres (x, y) of the patches in patch units, row-major, [1, N, 2]."""
-    ys, xs = torch.meshgrid(torch.arange(grid[0], device=device), torch.arange(grid[1], device=device), indexing="ij")
-    return (torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=-1).float() + 0.5)[None]
 
 
 def argmax_centres(S: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
@@ -88,7 +83,7 @@ def local_expectation(S: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
     [B, N, 2] in patch units: the coarse match with what sub-patch position S holds."""
     H, W = grid
     c = argmax_centres(S, grid)  # [B, N, 2]
-    xy = patch_centres(grid, S.device)[0]  # [N_d, 2]
+    xy = patch_positions(H, W, S.device)  # [N_d, 2]
     near = ((xy[None, None] - c[:, :, None]).abs() <= 1.0).all(dim=-1)  # [B, N, N_d]
     w = S.float() * near
     return (w @ xy) / w.sum(dim=-1, keepdim=True).clamp_min(1e-12)
