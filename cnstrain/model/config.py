@@ -14,6 +14,7 @@ REPRESENTATIONS = ("P", "S", "M")
 LAYER_KINDS = ("self", "cross")
 PRETRAINED_KINDS = ("timm-vit-b16",)
 MATCH_SOURCES = ("learned", "truth")
+CONTROLLER_HEADS = ("pooled", "error")
 
 
 @dataclass(frozen=True)
@@ -101,7 +102,16 @@ class ModelConfig:
     refine_crop: int = optional_key(40)
     """Side in pixels (at the network's resolution) of the two crops the refiner compares."""
 
+    controller_head: str = optional_key("pooled")
+    """The controller's output (cnstrain.model.controller): "pooled" (mean of the tokens and a
+    linear layer, the paper's) or "error" (a velocity linear in the match displacements with
+    per-patch gains and weights chosen by the tokens: zero when the images agree). "error"
+    reads the matches the controller is conditioned on: the refined ones (``refine``), the
+    ground truth (``matches_from = "truth"``) or the 3 x 3 expectation of S."""
+
     def __post_init__(self):
+        if self.controller_head not in CONTROLLER_HEADS:
+            raise ValueError(f"ModelConfig.controller_head must be one of {CONTROLLER_HEADS}, got {self.controller_head!r}")
         if self.matches_from not in MATCH_SOURCES:
             raise ValueError(f"ModelConfig.matches_from must be one of {MATCH_SOURCES}, got {self.matches_from!r}")
 

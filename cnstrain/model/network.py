@@ -15,7 +15,7 @@ from torch import nn
 
 from .backbone import RopeViT
 from .config import ModelConfig
-from .controller import Controller
+from .controller import Controller, displacements
 from .fine import FineCNN, Fusion
 from .matching import MatchingTransformer, score_matrix, true_score_matrix
 from .refine import FineMatcher, local_expectation
@@ -72,7 +72,8 @@ class CNSNet(nn.Module):
             self.visibility = nn.Linear(c.width, 1)
         self.fine = FineCNN(c.fine_width)
         self.fusion = Fusion(representation_channels(c.representation, c.anchors), c.fine_width, c.controller_width)
-        self.controller = Controller(c.controller_width, c.controller_depth, c.heads, c.mlp_ratio, c.rope_theta)
+        self.controller = Controller(c.controller_width, c.controller_depth, c.heads, c.mlp_ratio, c.rope_theta,
+                                     c.controller_head)
 
     def normalise(self, img: torch.Tensor) -> torch.Tensor:
         """uint8 RGB [B, 3, H, W] -> float [B, 3, H, W], (x / 255 - mean) / std."""
@@ -122,6 +123,7 @@ class CNSNet(nn.Module):
         grid = (H // p, W // p)
         x = self.normalise(torch.cat([current, desired], dim=0))  # [2B, 3, H, W]
         refined = vis_logit = None
+        ctrl_xy = ctrl_w = None  # the matches the "error" head reads: [B, N, 2] patch units, [B, N]
 
         if self.config.matches_from == "truth":
             # (1-3) a perfect matcher: S from the ground truth (the controller-alone diagnostic).
@@ -129,6 +131,7 @@ class CNSNet(nn.Module):
                 raise ValueError("a model with matches_from = 'truth' needs the batch's match_xy")
             S, confidence = true_score_matrix(match_xy.to(x.device), grid)
             log_S = None
+            ctrl_xy, ctrl_w = match_xy.to(x.device), confidence
         else:
             # (1) coarse features, both images in one batch.
             feats = self.backbone(x)  # [2B, N, C]
@@ -140,11 +143,15 @@ class CNSNet(nn.Module):
                 # (3b) sub-patch refinement and visibility; the controller reads those.
                 refined = self.refiner(x[:B], x[B:], local_expectation(S, grid), grid)
                 vis_logit = self.visibility(f_cur).squeeze(-1).float()  # [B, N]
-                S_ctrl = true_score_matrix(refined.detach(), grid)[0] * torch.sigmoid(vis_logit.detach()).unsqueeze(-1)
+                ctrl_xy, ctrl_w = refined.detach(), torch.sigmoid(vis_logit.detach())
+                S_ctrl = true_score_matrix(ctrl_xy, grid)[0] * ctrl_w.unsqueeze(-1)
                 if teacher > 0.0:
                     if match_xy is None:
                         raise ValueError("teacher > 0 needs the batch's match_xy")
-                    S_ctrl = teacher * true_score_matrix(match_xy.to(x.device), grid)[0] + (1.0 - teacher) * S_ctrl
+                    S_true, seen = true_score_matrix(match_xy.to(x.device), grid)
+                    S_ctrl = teacher * S_true + (1.0 - teacher) * S_ctrl
+                    ctrl_xy = torch.where(seen.unsqueeze(-1) > 0, teacher * match_xy.to(x.device) + (1.0 - teacher) * ctrl_xy, ctrl_xy)
+                    ctrl_w = teacher * seen + (1.0 - teacher) * ctrl_w
                 S = S_ctrl
             elif teacher > 0.0:
                 if match_xy is None:
@@ -152,6 +159,8 @@ class CNSNet(nn.Module):
                 S_true, seen = true_score_matrix(match_xy.to(x.device), grid)
                 mix = teacher * S_true + (1.0 - teacher) * S
                 S = torch.where(seen.unsqueeze(-1) > 0, mix, S)
+            if ctrl_xy is None:
+                ctrl_xy, ctrl_w = local_expectation(S, grid), confidence
         # (4) the conditioning representation (fp32).
         rep = self.representation(S, grid)  # [B, R, H16, W16]
         # (5) fine features and fusion.
@@ -159,7 +168,10 @@ class CNSNet(nn.Module):
         coords = self.patch_coordinates(grid, x.device).expand(B, -1, -1, -1)  # [B, 2, H16, W16]
         fused = self.fusion(rep, fine[:B], fine[B:], coords)  # [B, C', H16, W16]
         # (6) the controller.
-        log_norm, direction = self.controller(fused)
+        if self.config.controller_head == "error":
+            log_norm, direction = self.controller(fused, displacements(ctrl_xy, grid), ctrl_w)
+        else:
+            log_norm, direction = self.controller(fused)
         return ServoOutput(log_norm, direction, S, confidence, grid, log_S, refined, vis_logit)
 
     def trainable_parameters(self):
