@@ -93,6 +93,13 @@ def visibility_loss(pred: ServoOutput, match_xy: torch.Tensor) -> torch.Tensor:
     return F.binary_cross_entropy_with_logits(pred.visibility_logit.float(), seen)
 
 
+def certainty_loss(pred: ServoOutput, match_xy: torch.Tensor) -> torch.Tensor:
+    """Binary cross-entropy of the match-certainty logits against "in the refiner's reach"
+    (:func:`in_window`: seen, and the coarse match within one patch of the truth), over every
+    current patch."""
+    return F.binary_cross_entropy_with_logits(pred.certainty_logit.float(), in_window(pred, match_xy).float())
+
+
 @torch.no_grad()
 def refine_errors(pred: ServoOutput, match_xy: torch.Tensor) -> torch.Tensor:
     """End-point errors (desired patch units) of the refined matches at the patches in reach, 1-D."""

@@ -88,13 +88,16 @@ class LossConfig:
     patches whose coarse match is within one patch of the truth."""
     visibility: float = optional_key(0.0)
     """Binary cross-entropy of the predicted visibility of each current patch (``model.refine``)."""
+    certainty: float = optional_key(0.0)
+    """Binary cross-entropy of each refined match's certainty against "within the refiner's
+    reach of the truth" (``model.match_certainty``)."""
 
     def __post_init__(self):
-        for name in ("norm", "direction", "matching", "refine", "visibility"):
+        for name in ("norm", "direction", "matching", "refine", "visibility", "certainty"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1000.0:
                 raise ValueError(f"loss.{name} must be in [0, 1000], got {v}")
-        if self.norm + self.direction + self.matching + self.refine + self.visibility <= 0:
+        if self.norm + self.direction + self.matching + self.refine + self.visibility + self.certainty <= 0:
             raise ValueError("loss: at least one weight must be positive")
 
 
@@ -239,7 +242,8 @@ class TrainRecipe:
     def __post_init__(self):
         if self.schedule.warmup_steps > self.train.steps:
             raise ValueError(f"schedule.warmup_steps ({self.schedule.warmup_steps}) exceeds train.steps ({self.train.steps})")
-        modules = MODEL_MODULES + (REFINE_MODULES if self.model.refine else ())
+        modules = (MODEL_MODULES + (REFINE_MODULES if self.model.refine else ())
+                   + (("certainty",) if self.model.match_certainty else ()))
         named = list(self.train.freeze)
         for entry in self.train.init_modules:
             name, sep, source = entry.partition("=")
@@ -251,12 +255,15 @@ class TrainRecipe:
                 raise ValueError(f"train.freeze / train.init_modules: {name!r} is not a module of this model ({', '.join(modules)})")
         if (self.loss.refine > 0 or self.loss.visibility > 0) and not self.model.refine:
             raise ValueError("loss.refine and loss.visibility need model.refine = true")
+        if self.loss.certainty > 0 and not self.model.match_certainty:
+            raise ValueError("loss.certainty needs model.match_certainty = true")
 
     @property
     def matches(self) -> bool:
         """Whether batches carry ground-truth matches (the loss or the metrics need them)."""
         return (self.loss.matching > 0 or self.data.matches or self.model.matches_from == "truth"
-                or self.train.teacher_matches_steps > 0 or self.loss.refine > 0 or self.loss.visibility > 0)
+                or self.train.teacher_matches_steps > 0 or self.loss.refine > 0 or self.loss.visibility > 0
+                or self.loss.certainty > 0)
 
     @property
     def hash(self) -> str:

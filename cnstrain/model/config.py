@@ -102,6 +102,12 @@ class ModelConfig:
     refine_crop: int = optional_key(40)
     """Side in pixels (at the network's resolution) of the two crops the refiner compares."""
 
+    match_certainty: bool = optional_key(False)
+    """With ``refine``: a head on the refiner's last hidden layer (it sees both crops) giving
+    the logit that the true landing point is within the refiner's reach (one patch of the
+    coarse match): the weight the controller gives each refined match instead of the predicted
+    visibility. Trained by ``loss.certainty``."""
+
     controller_head: str = optional_key("pooled")
     """The controller's output (cnstrain.model.controller): "pooled" (mean of the tokens and a
     linear layer, the paper's) or "error" (a velocity linear in the match displacements with
@@ -147,6 +153,10 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.representation must be one of {REPRESENTATIONS}, got {self.representation!r}")
         if not isinstance(self.refine, bool):
             raise ValueError(f"ModelConfig.refine must be true or false, got {self.refine!r}")
+        if not isinstance(self.match_certainty, bool):
+            raise ValueError(f"ModelConfig.match_certainty must be true or false, got {self.match_certainty!r}")
+        if self.match_certainty and not self.refine:
+            raise ValueError("ModelConfig.match_certainty needs refine = true (it reads the refiner)")
         if self.refine and self.matches_from == "truth":
             raise ValueError("ModelConfig.refine needs learned matches (matches_from = 'learned')")
         if not isinstance(self.freeze_backbone, bool):

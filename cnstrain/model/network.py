@@ -42,6 +42,9 @@ class ServoOutput(NamedTuple):
     """[B, N_c, 2] refined matches in desired patch units (``model.refine``), for its loss."""
     visibility_logit: torch.Tensor | None = None
     """[B, N_c] logit that current patch i is seen in the desired image (``model.refine``)."""
+    certainty_logit: torch.Tensor | None = None
+    """[B, N_c] logit that the refined match of patch i is within the refiner's reach of the
+    truth (``model.match_certainty``)."""
 
     def velocity(self) -> torch.Tensor:
         """[B, 6] normalised velocity sigma(l) dir / |dir|."""
@@ -70,6 +73,9 @@ class CNSNet(nn.Module):
         if c.refine:
             self.refiner = FineMatcher(c.refine_width, c.refine_crop)
             self.visibility = nn.Linear(c.width, 1)
+            if c.match_certainty:
+                h = FineMatcher.HIDDEN
+                self.certainty = nn.Sequential(nn.Linear(h, h), nn.GELU(), nn.Linear(h, 1))
         self.fine = FineCNN(c.fine_width)
         self.fusion = Fusion(representation_channels(c.representation, c.anchors), c.fine_width, c.controller_width)
         self.controller = Controller(c.controller_width, c.controller_depth, c.heads, c.mlp_ratio, c.rope_theta,
@@ -110,7 +116,7 @@ class CNSNet(nn.Module):
 
         With ``config.refine`` the controller reads instead the refined matches spread
         bilinearly (a perfect matcher's S at the refined positions), each row weighted by the
-        patch's predicted visibility, both without gradient from the velocity loss (their own
+        patch's predicted visibility (its match certainty with ``match_certainty``), both without gradient from the velocity loss (their own
         losses train them); teacher forcing then mixes every row with the truth (zero rows for
         unseen patches, as the truth controller learned them). ``scores`` is what the
         controller read."""
@@ -122,7 +128,7 @@ class CNSNet(nn.Module):
             raise ValueError(f"image size {H} x {W} is not a multiple of the patch {p}")
         grid = (H // p, W // p)
         x = self.normalise(torch.cat([current, desired], dim=0))  # [2B, 3, H, W]
-        refined = vis_logit = None
+        refined = vis_logit = cert_logit = None
         ctrl_xy = ctrl_w = None  # the matches the "error" head reads: [B, N, 2] patch units, [B, N]
 
         if self.config.matches_from == "truth":
@@ -141,9 +147,12 @@ class CNSNet(nn.Module):
             S, confidence, log_S = score_matrix(f_cur, f_des, self.config.temperature, return_log=True)  # [B, N, N], [B, N]
             if self.config.refine:
                 # (3b) sub-patch refinement and visibility; the controller reads those.
-                refined = self.refiner(x[:B], x[B:], local_expectation(S, grid), grid)
+                refined, hidden = self.refiner(x[:B], x[B:], local_expectation(S, grid), grid, return_hidden=True)
                 vis_logit = self.visibility(f_cur).squeeze(-1).float()  # [B, N]
-                ctrl_xy, ctrl_w = refined.detach(), torch.sigmoid(vis_logit.detach())
+                if self.config.match_certainty:
+                    cert_logit = self.certainty(hidden).squeeze(-1).float()  # [B, N]
+                ctrl_xy = refined.detach()
+                ctrl_w = torch.sigmoid((vis_logit if cert_logit is None else cert_logit).detach())
                 S_ctrl = true_score_matrix(ctrl_xy, grid)[0] * ctrl_w.unsqueeze(-1)
                 if teacher > 0.0:
                     if match_xy is None:
@@ -172,7 +181,7 @@ class CNSNet(nn.Module):
             log_norm, direction = self.controller(fused, displacements(ctrl_xy, grid), ctrl_w)
         else:
             log_norm, direction = self.controller(fused)
-        return ServoOutput(log_norm, direction, S, confidence, grid, log_S, refined, vis_logit)
+        return ServoOutput(log_norm, direction, S, confidence, grid, log_S, refined, vis_logit, cert_logit)
 
     def trainable_parameters(self):
         return [p for p in self.parameters() if p.requires_grad]

@@ -39,11 +39,11 @@ class FineMatcher(nn.Module):
         side = crop
         for _ in range(4):
             side = (side + 1) // 2
-        head = nn.Linear(64, 2)
+        head = nn.Linear(self.HIDDEN, 2)
         nn.init.zeros_(head.weight)
         nn.init.zeros_(head.bias)
         self.net = nn.Sequential(_conv(6, c1, 2), _conv(c1, c2, 2), _conv(c2, c3, 2), _conv(c3, c3, 2), nn.Flatten(),
-                                 nn.Linear(c3 * side * side, 64), nn.GELU(), head)
+                                 nn.Linear(c3 * side * side, self.HIDDEN), nn.GELU(), head)
 
     def crops(self, img: torch.Tensor, xy: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
         """img [B, 3, H, W], xy [B, N, 2] (patch units of ``grid``) -> [B, N, 3, crop, crop]:
@@ -59,16 +59,22 @@ class FineMatcher(nn.Module):
         out = F.grid_sample(img.float(), g.reshape(B, N * c, c, 2), align_corners=False)  # [B, C, N c, c]
         return out.view(B, C, N, c, c).permute(0, 2, 1, 3, 4)
 
-    def forward(self, cur: torch.Tensor, des: torch.Tensor, coarse_xy: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+    HIDDEN = 64
+    """Width of the last hidden layer (what a ``match_certainty`` head reads)."""
+
+    def forward(self, cur: torch.Tensor, des: torch.Tensor, coarse_xy: torch.Tensor, grid: tuple[int, int],
+                return_hidden: bool = False):
         """cur, des: normalised images [B, 3, H, W]; coarse_xy [B, N, 2] (desired patch units,
-        no gradient taken) -> refined matches [B, N, 2], differentiable in the refiner's weights."""
+        no gradient taken) -> refined matches [B, N, 2], differentiable in the refiner's weights
+        (and, with ``return_hidden``, the last hidden layer [B, N, HIDDEN] as well)."""
         B, N = coarse_xy.shape[:2]
         coarse = coarse_xy.detach().float()
         with torch.no_grad():
             pair = torch.cat([self.crops(cur, patch_positions(*grid, cur.device).expand(B, -1, -1), grid),
                               self.crops(des, coarse, grid)], dim=2)  # [B, N, 6, c, c]
-        d = self.net(pair.reshape(B * N, *pair.shape[2:]))
-        return coarse + d.view(B, N, 2).float()
+        hidden = self.net[:-1](pair.reshape(B * N, *pair.shape[2:]))
+        refined = coarse + self.net[-1](hidden).view(B, N, 2).float()
+        return (refined, hidden.view(B, N, -1)) if return_hidden else refined
 
 
 def argmax_centres(S: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:

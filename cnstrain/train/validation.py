@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import torch
 
-from ..losses import match_accuracy, matching_loss, refine_errors, refine_loss, servo_loss, visibility_loss
+from ..losses import (certainty_loss, in_window, match_accuracy, matching_loss, refine_errors, refine_loss, servo_loss,
+                      visibility_loss)
 from ..recipe import TrainRecipe
 from .distributed import autocast_for
 
@@ -17,7 +18,7 @@ def to_device(batch: dict, device: torch.device) -> dict:
 
 def recipe_loss(out, batch: dict, recipe: TrainRecipe) -> tuple[torch.Tensor, dict]:
     """The recipe's weighted loss of one batch and its terms (detached floats are the caller's):
-    (total, {"loss_norm", "loss_dir"[, "loss_match"][, "loss_refine", "loss_vis"]})."""
+    (total, {"loss_norm", "loss_dir"[, "loss_match"][, "loss_refine", "loss_vis"][, "loss_cert"]})."""
     w = recipe.loss
     total, ln, ld = servo_loss(out, batch["label"], w.norm, w.direction)
     terms = {"loss_norm": ln, "loss_dir": ld}
@@ -26,7 +27,10 @@ def recipe_loss(out, batch: dict, recipe: TrainRecipe) -> tuple[torch.Tensor, di
         if out.refined_xy is not None:
             terms["loss_refine"] = refine_loss(out, batch["match_xy"])
             terms["loss_vis"] = visibility_loss(out, batch["match_xy"])
-        for key, weight in (("loss_match", w.matching), ("loss_refine", w.refine), ("loss_vis", w.visibility)):
+        if out.certainty_logit is not None:
+            terms["loss_cert"] = certainty_loss(out, batch["match_xy"])
+        for key, weight in (("loss_match", w.matching), ("loss_refine", w.refine), ("loss_vis", w.visibility),
+                            ("loss_cert", w.certainty)):
             if key in terms and weight > 0:
                 total = total + weight * terms[key]
     return total, terms
@@ -39,7 +43,8 @@ def validation_loss(model, loader_factory, recipe: TrainRecipe, device) -> dict 
     ``val_loss_norm``, ``val_loss_dir``, and with ground-truth matches ``val_loss_match`` and
     ``val_match_acc`` (share of seen patches matched within one patch); with a refiner also
     ``val_loss_refine``, ``val_loss_vis``, ``val_refine_px`` / ``val_refine_px_median`` (end-point
-    error in model pixels of the refined matches in reach) and ``val_vis_acc``.
+    error in model pixels of the refined matches in reach) and ``val_vis_acc``; with a match
+    certainty head ``val_loss_cert`` and ``val_cert_acc`` (its logit's sign against "in reach").
 
     ``loader_factory()`` gives a fresh iterator over val batches, or None without val samples
     (:meth:`~cnstrain.train.streams.Streams.val_iter`); None is returned then, and when the
@@ -49,7 +54,7 @@ def validation_loss(model, loader_factory, recipe: TrainRecipe, device) -> dict 
         return None
     model.eval()
     sums, n, hits, seen = {}, 0, 0.0, 0
-    errors, vis_hits, vis_n = [], 0, 0
+    errors, vis_hits, vis_n, cert_hits = [], 0, 0, 0
     w = recipe.loss
     with autocast_for(recipe, device):
         for i, batch in enumerate(it):
@@ -73,6 +78,8 @@ def validation_loss(model, loader_factory, recipe: TrainRecipe, device) -> dict 
                     truth = torch.isfinite(b["match_xy"]).all(dim=-1)
                     vis_hits += int(((out.visibility_logit > 0) == truth).sum())
                     vis_n += truth.numel()
+                    if out.certainty_logit is not None:
+                        cert_hits += int(((out.certainty_logit > 0) == in_window(out, b["match_xy"])).sum())
     model.train()
     if not n:
         return None
@@ -85,4 +92,6 @@ def validation_loss(model, loader_factory, recipe: TrainRecipe, device) -> dict 
         result["val_refine_px_median"] = float(px.median())
     if vis_n:
         result["val_vis_acc"] = vis_hits / vis_n
+        if recipe.model.match_certainty:
+            result["val_cert_acc"] = cert_hits / vis_n
     return result

@@ -89,3 +89,41 @@ def test_the_controller_reads_the_refined_matches_weighted_by_visibility():
         assert torch.allclose(out.scores, S_ref * torch.sigmoid(out.visibility_logit)[..., None], atol=1e-6)
         teach = net(img, img.flip(-1), truth, teacher=1.0)
         assert torch.allclose(teach.scores, true_score_matrix(truth, out.grid)[0], atol=1e-6)
+
+
+def test_certainty_loss_is_binary_cross_entropy_against_in_reach():
+    """Patch 0: seen, coarse match (argmax centre 0.5, 0.5) within a patch of the truth: in
+    reach; patch 1: seen but two patches away; patch 2: not seen."""
+    from cnstrain.losses import certainty_loss
+    truth = torch.tensor([[[0.9, 0.4], [2.5, 0.5], [float("nan")] * 2]])
+    S = torch.zeros(1, 3, 9)
+    S[0, :, 0] = 1.0  # every row's argmax: desired patch 0, centre (0.5, 0.5)
+    logits = torch.tensor([[1.5, -0.5, 2.0]])
+    out = ServoOutput(torch.zeros(1), torch.zeros(1, 6), S, torch.ones(1, 3), (3, 3), None, torch.zeros(1, 3, 2),
+                      torch.zeros(1, 3), logits)
+    sig = lambda z: 1 / (1 + math.exp(-z))
+    want = -(math.log(sig(1.5)) + math.log(1 - sig(-0.5)) + math.log(1 - sig(2.0))) / 3
+    assert float(certainty_loss(out, truth)) == pytest.approx(want, rel=1e-6)
+
+
+def test_the_controller_weighs_refined_matches_by_their_certainty():
+    """With match_certainty the controller's S rows are weighted by sigmoid(certainty), not by
+    the visibility; the refiner's offsets are unchanged by adding the head."""
+    torch.manual_seed(0)
+    kw = dict(image_size=32, width=32, depth=1, heads=2, matching_layers=("self", "cross"), fine_width=8,
+              controller_width=32, controller_depth=1, anchors=2, refine=True, refine_width=8, refine_crop=16)
+    net = CNSNet(ModelConfig(match_certainty=True, **kw)).eval()
+    torch.nn.init.normal_(net.refiner.net[-1].weight, std=0.1)
+    img = torch.randint(0, 255, (1, 3, 32, 32), dtype=torch.uint8)
+    with torch.no_grad():
+        out = net(img, img.flip(-1))
+        S_ref, _ = true_score_matrix(out.refined_xy, out.grid)
+        assert torch.allclose(out.scores, S_ref * torch.sigmoid(out.certainty_logit)[..., None], atol=1e-6)
+        plain = CNSNet(ModelConfig(**kw)).eval()
+        plain.load_state_dict({k: v for k, v in net.state_dict().items() if not k.startswith("certainty.")})
+        assert torch.equal(plain(img, img.flip(-1)).refined_xy, out.refined_xy)
+
+
+def test_match_certainty_needs_the_refiner():
+    with pytest.raises(ValueError, match="match_certainty needs refine"):
+        ModelConfig(match_certainty=True)
