@@ -4,8 +4,8 @@ An ablation recipe names training recipes (the variants) and seeds. Each (varian
 is an ordinary ``cnstrain fit`` run in ``DIR/runs/VARIANT-seedN`` with ``train.seed`` set, so
 the ablation resumes as its runs do. When all have finished, ``ablation.json`` and
 ``ablation.md`` hold training and validation loss at fixed steps (mean and spread over seeds)
-and ``ablation.png`` plots loss against step per variant with the seed spread (the analogue of
-the paper's Fig. 4).
+and ``ablation.png`` plots training loss, validation loss and the validation direction term
+against step per variant with the seed spread (the analogue of the paper's Fig. 4).
 """
 
 from __future__ import annotations
@@ -78,7 +78,8 @@ def summarise(runs: dict[str, dict[int, Path]], report_steps: list[int], smooth:
             va = [r for r in m if "val_loss" in r]
             ts, tl = np.array([r["step"] for r in tr]), _smooth(np.array([r["loss"] for r in tr]), smooth)
             vs, vl = np.array([r["step"] for r in va]), np.array([r["val_loss"] for r in va])
-            curves[variant][seed] = (ts, tl, vs, vl)
+            vd = np.array([r.get("val_loss_dir", np.nan) for r in va])
+            curves[variant][seed] = (ts, tl, vs, vl, vd)
             for s in report_steps:
                 rows["train_loss"].setdefault(s, []).append(_value_at(ts, tl, s))
                 if len(vs):
@@ -121,9 +122,9 @@ def write_outputs(out: Path, recipe: AblationRecipe, runs, report_steps, summary
             lines.append(f"| {variant} | " + " | ".join(cells) + " |")
         lines.append("")
     (out / "ablation.md").write_text("\n".join(lines))
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    fig, axes = plt.subplots(1, 3, figsize=(18, 4))
     for (variant, by_seed), color in zip(summary["curves"].items(), plt.rcParams["axes.prop_cycle"].by_key()["color"]):
-        for ax, idx in ((axes[0], (0, 1)), (axes[1], (2, 3))):
+        for ax, idx in ((axes[0], (0, 1)), (axes[1], (2, 3)), (axes[2], (2, 4))):
             series = [(c[idx[0]], c[idx[1]]) for c in by_seed.values() if len(c[idx[0]])]
             if not series:
                 continue
@@ -132,7 +133,7 @@ def write_outputs(out: Path, recipe: AblationRecipe, runs, report_steps, summary
             ys = np.stack([s[1][:n] for s in series])
             ax.plot(steps, ys.mean(0), color=color, label=variant)
             ax.fill_between(steps, ys.min(0), ys.max(0), color=color, alpha=0.2)
-    for ax, title in zip(axes, ("training loss", "validation loss")):
+    for ax, title in zip(axes, ("training loss", "validation loss", "validation direction term (1 - cos)")):
         ax.set_xlabel("step")
         ax.set_title(title)
         ax.grid(alpha=0.3)
