@@ -45,15 +45,22 @@ ARRIVE_PRECISION = 0.95
 
 
 @torch.no_grad()
-def arrival_table(model, recipe, translation: float = 0.1, rotation_deg: float = 10.0) -> dict:
+def arrival_table(model, recipe, translation: float | None = None, rotation_deg: float | None = None) -> dict:
     """How well the predicted normalised speed sigma(l) tells "arrived": on the validation
     batches, for each threshold of ARRIVE_GRID, the share of pairs predicted below it, the
     precision (share of those inside the success tolerance: |nu*| < ``translation``, the
     translation error over d*, and |omega*| < ``rotation_deg``, from the label) and the recall
     (share of pairs inside the tolerance predicted below it); ``suggested``: the largest
     threshold with precision >= ARRIVE_PRECISION and at least one pair below it (0: none), the
-    value for ``cnstrain eval --arrive`` / ``cnstrain export --arrive``."""
+    value for ``cnstrain eval --arrive`` / ``cnstrain export --arrive``. The tolerance defaults
+    to the closed-loop benchmark's (:class:`cnstrain.evaluate.bench.LoopConfig`)."""
     import numpy as np
+
+    from .evaluate.bench import LoopConfig
+
+    loop = LoopConfig()
+    translation = loop.success_translation if translation is None else translation
+    rotation_deg = loop.success_rotation_deg if rotation_deg is None else rotation_deg
 
     it = Streams(recipe, 0, 1).val_iter()
     if it is None:

@@ -8,7 +8,7 @@ v = sigma(l) dir / |dir|.
   and a weight logit a_i; with e_i the displacement of its match (normalised image units) and
   w_i its visibility,
 
-      v = sum_i softmax_i(a_i + log w_i) G_i e_i,   l = sigma^-1(|v|),   dir = v.
+      v = sum_i softmax_i(a_i + log w_i) [w_i > 0] G_i e_i,   l = sigma^-1(|v|),   dir = v.
 
   Zero displacement gives zero velocity whatever the tokens: the controller cannot keep moving
   once the images agree, and per-patch noise in the matches averages out in the weighted sum.
@@ -20,18 +20,17 @@ import torch
 from torch import nn
 
 from .blocks import Block
+from .config import CONTROLLER_HEADS
 from .rope import patch_positions, rope_angles
 from .velocity import sigma_inv
-
-HEADS = ("pooled", "error")
 
 
 class Controller(nn.Module):
     def __init__(self, width: int, depth: int, heads: int, mlp_ratio: float = 4.0, rope_theta: float = 100.0,
                  head: str = "pooled"):
         super().__init__()
-        if head not in HEADS:
-            raise ValueError(f"controller head must be one of {HEADS}, got {head!r}")
+        if head not in CONTROLLER_HEADS:
+            raise ValueError(f"controller head must be one of {CONTROLLER_HEADS}, got {head!r}")
         self.heads, self.rope_theta, self.kind = heads, rope_theta, head
         self.blocks = nn.ModuleList([Block(width, heads, mlp_ratio) for _ in range(depth)])
         self.norm = nn.LayerNorm(width)

@@ -32,6 +32,9 @@ class FineMatcher(nn.Module):
     channels: four stride-2 convolutions, then two linear layers. The last layer starts at
     zero, so an untrained refiner returns the coarse matches."""
 
+    HIDDEN = 64
+    """Width of the last hidden layer (what a ``match_certainty`` head reads)."""
+
     def __init__(self, width: int = 32, crop: int = 40):
         super().__init__()
         self.crop = crop
@@ -58,9 +61,6 @@ class FineMatcher(nn.Module):
         g = torch.stack([(2 * gx / W - 1).expand(B, N, c, c), (2 * gy / H - 1).expand(B, N, c, c)], dim=-1)
         out = F.grid_sample(img.float(), g.reshape(B, N * c, c, 2), align_corners=False)  # [B, C, N c, c]
         return out.view(B, C, N, c, c).permute(0, 2, 1, 3, 4)
-
-    HIDDEN = 64
-    """Width of the last hidden layer (what a ``match_certainty`` head reads)."""
 
     def forward(self, cur: torch.Tensor, des: torch.Tensor, coarse_xy: torch.Tensor, grid: tuple[int, int],
                 return_hidden: bool = False):
