@@ -1,7 +1,9 @@
 """Saving and loading a trained network: one .safetensors file holding the weights and, in
 its metadata, the ModelConfig as JSON. safetensors holds tensors only, so loading can never
 run code (the weights_only guarantee). The file is written next to its destination and
-renamed into place, so a crash never leaves a half-written model.
+renamed into place, so a crash never leaves a half-written model. The header is written in one
+canonical order (keys sorted), so the same weights and config give the same bytes: an export
+reproduces exactly (safetensors itself orders the metadata map differently from call to call).
 
 A pretrained backbone's frozen weights are saved with the rest: a saved model loads without
 the original checkpoint.
@@ -15,7 +17,7 @@ from pathlib import Path
 import torch
 
 from cnsdata.errors import UserError
-from cnsdata.fileio import atomic_output
+from cnsdata.fileio import atomic_write_bytes
 
 from .config import ModelConfig
 from .network import CNSNet
@@ -25,16 +27,26 @@ FORMAT_KEY = "cnstrain.format"
 FORMAT = "cnsnet-1"
 
 
+def canonical_header(blob: bytes) -> bytes:
+    """A safetensors file's bytes with its JSON header rewritten with sorted keys (padded with
+    spaces to a multiple of 8 bytes, as the format allows); the tensor data, whose offsets are
+    relative to the end of the header, is unchanged."""
+    n = int.from_bytes(blob[:8], "little")
+    header = json.dumps(json.loads(blob[8:8 + n]), sort_keys=True, separators=(",", ":")).encode()
+    header += b" " * (-len(header) % 8)
+    return len(header).to_bytes(8, "little") + header + blob[8 + n:]
+
+
 def save_model(model: CNSNet, path: str | Path) -> Path:
-    """Write ``model`` (weights + config) to ``path`` (.safetensors), atomically."""
-    from safetensors.torch import save_file
+    """Write ``model`` (weights + config) to ``path`` (.safetensors), atomically and
+    byte-deterministically."""
+    from safetensors.torch import save
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     meta = {CONFIG_KEY: json.dumps(model.config.to_dict(), sort_keys=True), FORMAT_KEY: FORMAT}
-    with atomic_output(path) as tmp:
-        save_file(state, str(tmp), metadata=meta)
+    atomic_write_bytes(path, canonical_header(save(state, metadata=meta)))
     return path
 
 

@@ -29,6 +29,33 @@ def test_round_trip(tmp_path, rep):
     assert torch.equal(a.log_norm, b.log_norm) and torch.equal(a.direction, b.direction)
 
 
+def test_saving_is_byte_deterministic_and_the_header_canonical(tmp_path):
+    """The same weights and config give the same bytes however often they are saved (safetensors
+    alone orders its metadata map differently from call to call); the canonical header holds what
+    safetensors wrote: the same tensors and metadata load from both."""
+    from safetensors import safe_open
+    from safetensors.torch import save
+
+    from cnstrain.model.serialization import canonical_header
+
+    torch.manual_seed(2)
+    model = CNSNet(ModelConfig(**TINY)).eval()
+    blobs = {save_model(model, tmp_path / f"m{i}.safetensors").read_bytes() for i in range(8)}
+    assert len(blobs) == 1
+    blob = blobs.pop()
+    n = int.from_bytes(blob[:8], "little")
+    assert n % 8 == 0 and blob[8:9] == b"{"
+    header = blob[8:8 + n].decode().rstrip()
+    assert header == json.dumps(json.loads(header), sort_keys=True, separators=(",", ":"))
+    raw = save({k: v.contiguous() for k, v in model.state_dict().items()}, metadata={"b": "2", "a": "1", "c": "3"})
+    (tmp_path / "raw.safetensors").write_bytes(raw)
+    (tmp_path / "canon.safetensors").write_bytes(canonical_header(raw))
+    with safe_open(str(tmp_path / "raw.safetensors"), "pt") as f, safe_open(str(tmp_path / "canon.safetensors"), "pt") as g:
+        assert f.metadata() == g.metadata() == {"a": "1", "b": "2", "c": "3"}
+        assert sorted(f.keys()) == sorted(g.keys())
+        assert all(torch.equal(f.get_tensor(k), g.get_tensor(k)) for k in f.keys())
+
+
 def test_missing_file(tmp_path):
     path = tmp_path / "nope.safetensors"
     with pytest.raises(UserError, match="no such model file") as err:
