@@ -9,7 +9,9 @@ The folder holds what a user needs to run the policy and to know where it came f
 * ``card.json``: the run's last step, its last validation figures, the recipe hash, each data
   source's name, size and recipe hash (the datasets' own ``dataset.json``), the ``init_from``
   chain of a staged run, and the summaries of the closed-loop results given with
-  ``--results`` (``cnstrain eval`` output folders).
+  ``--results`` (``cnstrain eval`` output folders), and how the policy is meant to run: its
+  arrival threshold (``--arrive``) and Kalman smoothing (``--kalman``), which ``cnstrain eval``
+  applies unless told otherwise.
 
 Every file is written atomically (a temporary file renamed into place).
 """
@@ -70,11 +72,14 @@ def _stages(recipe: dict) -> list[dict]:
     return chain
 
 
-def export_policy(run: str | Path, out: str | Path, results: list[str] = (), half: bool = True, arrive: float = 0.0) -> Path:
-    """Write the run's latest weights (fp16 unless ``half`` is False), its recipe and a card;
-    ``arrive`` (> 0) is the policy's arrival threshold, kept in the card where
-    :meth:`cnstrain.policy.NeuralPolicy.from_checkpoint` reads it (``cnstrain val --arrival``
-    suggests one)."""
+def export_policy(run: str | Path, out: str | Path, results: list[str] = (), half: bool = True, arrive: float = 0.0,
+                  kalman: tuple[float, float] | None = None) -> Path:
+    """Write the run's latest weights (fp16 unless ``half`` is False), its recipe and a card.
+    The card also says how the policy is meant to run (:class:`cnstrain.policy.CardSettings`,
+    what ``cnstrain eval`` applies unless told otherwise): ``arrive`` (> 0), its arrival
+    threshold (``cnstrain val --arrival`` suggests one; also read by
+    :meth:`cnstrain.policy.NeuralPolicy.from_checkpoint`), and ``kalman`` (q, r), the loop's
+    Kalman smoothing of its command."""
     import torch
 
     from cnsdata.config import recipe_hash
@@ -122,6 +127,8 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
     }
     if arrive:
         card["arrive"] = float(arrive)
+    if kalman is not None:
+        card["kalman"] = {"q": float(kalman[0]), "r": float(kalman[1])}
     atomic_write_bytes(out / "recipe.json", (json.dumps(recipe, indent=1, sort_keys=True) + "\n").encode())
     atomic_write_bytes(out / "card.json", (json.dumps(card, indent=1, sort_keys=True) + "\n").encode())
     return out
@@ -134,11 +141,19 @@ def configure_parser(p) -> None:
     p.add_argument("--fp32", action="store_true", help="keep fp32 weights (default: fp16, half the size)")
     p.add_argument("--arrive", type=float, default=0.0, metavar="SPEED",
                    help="the policy's arrival threshold, stored in card.json (see cnstrain val --arrival)")
+    p.add_argument("--kalman", action="store_true",
+                   help="the policy runs with the loop's Kalman smoothing of its command (stored in card.json; "
+                        "cnstrain eval applies it unless given --no-kalman)")
+    p.add_argument("--kalman-q", type=float, default=1.0, help="with --kalman: its process noise (default 1)")
+    p.add_argument("--kalman-r", type=float, default=1e-3, help="with --kalman: its measurement noise (default 1e-3)")
 
 
 def run(args) -> int:
     if not 0.0 <= args.arrive < 10.0:
         raise UserError(f"--arrive must be in [0, 10), got {args.arrive}")
-    out = export_policy(args.run, args.out, args.results, half=not args.fp32, arrive=args.arrive)
+    if not (args.kalman_q > 0 and args.kalman_r > 0):
+        raise UserError(f"--kalman-q and --kalman-r must be positive, got {args.kalman_q} and {args.kalman_r}")
+    kalman = (args.kalman_q, args.kalman_r) if args.kalman else None
+    out = export_policy(args.run, args.out, args.results, half=not args.fp32, arrive=args.arrive, kalman=kalman)
     print(f"cnstrain export: wrote {out}/model.safetensors, recipe.json and card.json")
     return 0

@@ -55,17 +55,35 @@ class StepInfo:
     """(6,) the returned velocity."""
 
 
-def card_arrive(weights: Path) -> float:
-    """The arrival threshold in the ``card.json`` beside ``weights`` (0 without a card or key)."""
+@dataclass(frozen=True)
+class CardSettings:
+    """How an exported policy is meant to run, from the ``card.json`` beside its weights
+    (written by ``cnstrain export``): what ``cnstrain eval`` applies unless told otherwise."""
+
+    arrive: float = 0.0
+    """Arrival threshold on the predicted normalised speed (0: none; ``export --arrive``)."""
+    kalman: tuple[float, float] | None = None
+    """(q, r) of the loop's Kalman smoothing of the command (None: none; ``export --kalman``)."""
+
+
+def card_settings(weights: Path) -> CardSettings:
+    """The settings in the ``card.json`` beside ``weights`` (the defaults without a card);
+    UserError naming the card if it is not one."""
     import json
 
     card = Path(weights).parent / "card.json"
     if not card.is_file():
-        return 0.0
+        return CardSettings()
     try:
-        return float(json.loads(card.read_text()).get("arrive", 0.0))
-    except (ValueError, TypeError, AttributeError):
-        raise UserError("card.json: not a policy card (bad JSON or arrive value)", card) from None
+        d = json.loads(card.read_text())
+        arrive = float(d.get("arrive", 0.0))
+        k = d.get("kalman")
+        kalman = None if k is None else (float(k["q"]), float(k["r"]))
+    except (ValueError, TypeError, AttributeError, KeyError):
+        raise UserError("card.json: not a policy card (bad JSON, arrive or kalman value)", card) from None
+    if not 0.0 <= arrive < 10.0 or (kalman is not None and not (kalman[0] > 0 and kalman[1] > 0)):
+        raise UserError("card.json: arrive must be in [0, 10) and kalman's q and r positive", card)
+    return CardSettings(arrive, kalman)
 
 
 class NeuralPolicy:
@@ -105,7 +123,7 @@ class NeuralPolicy:
         if path.is_dir():
             path = path / "model.safetensors"
         if kwargs.get("arrive") is None:
-            kwargs["arrive"] = card_arrive(path)
+            kwargs["arrive"] = card_settings(path).arrive
         return cls(load_model(path, kwargs.get("device", "cpu")), **kwargs)
 
     def _tensor(self, rgb: np.ndarray) -> torch.Tensor:

@@ -14,6 +14,7 @@ See docs/benchmark.md.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 from pathlib import Path
 
@@ -46,9 +47,13 @@ def configure_parser(p) -> None:
                    help="neural policy: command zero once the predicted normalised speed is below SPEED "
                         "(the network judges itself arrived; 0: off; default: the exported policy's own, "
                         "from its card.json, else off)")
-    p.add_argument("--kalman", action="store_true", help="smooth the commanded velocity with a Kalman filter")
-    p.add_argument("--kalman-q", type=float, default=1.0, help="Kalman process noise (unit-world (1/s^2)^2)")
-    p.add_argument("--kalman-r", type=float, default=1e-3, help="Kalman measurement noise (unit-world (1/s)^2)")
+    p.add_argument("--kalman", action=argparse.BooleanOptionalAction, default=None,
+                   help="smooth the commanded velocity with a Kalman filter (--no-kalman: do not; default: as the "
+                        "exported policy's card.json says, else off)")
+    p.add_argument("--kalman-q", type=float, default=None,
+                   help="Kalman process noise (unit-world (1/s^2)^2; default: the card's, else 1)")
+    p.add_argument("--kalman-r", type=float, default=None,
+                   help="Kalman measurement noise (unit-world (1/s)^2; default: the card's, else 1e-3)")
     p.add_argument("--device", default="cpu", help="torch device of the neural policy")
     p.add_argument("--label", default=None, help="row label in the tables (default from the policy and options)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
@@ -73,11 +78,16 @@ def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path 
     if spec.neural:
         import os
 
-        from cnstrain.policy import card_arrive
+        from cnstrain.policy import card_settings
 
-        if spec.arrive is None:  # the exported policy's own threshold (0 without a card)
-            spec = dataclasses.replace(spec, arrive=card_arrive(Path(spec.policy)))
-            opts["arrive"] = spec.arrive
+        card = card_settings(Path(spec.policy))  # how the exported policy is meant to run
+        if spec.arrive is None:  # its own threshold (0 without a card)
+            opts["arrive"] = card.arrive
+        if opts.get("kalman") is None and card.kalman is not None:
+            opts["kalman"] = True
+        if opts.get("kalman") and card.kalman is not None:
+            opts.setdefault("kalman_q", card.kalman[0])
+            opts.setdefault("kalman_r", card.kalman[1])
 
         opts_threads = max(1, (os.cpu_count() or 1) // max(1, workers))
         spec = make_spec(policy, **dict(opts, torch_threads=opts_threads))
@@ -128,6 +138,9 @@ def run(args) -> int:
         raise UserError("--episodes must be at least 1")
     if args.arrive is not None and not 0.0 <= args.arrive < 10.0:
         raise UserError(f"--arrive must be in [0, 10), got {args.arrive}")
+    for name in ("kalman_q", "kalman_r"):
+        if getattr(args, name) is not None and not getattr(args, name) > 0:
+            raise UserError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.max_steps is not None and args.max_steps < 1:
         raise UserError("--max-steps must be at least 1")
     bench = load_benchmark(args.bench, progress=not args.no_progress, sets=args.set)

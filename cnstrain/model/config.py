@@ -102,6 +102,13 @@ class ModelConfig:
     refine_crop: int = optional_key(40)
     """Side in pixels (at the network's resolution) of the two crops the refiner compares."""
 
+    refine_align: bool = optional_key(False)
+    """With ``refine``: cut the desired crops rotated and scaled by the similarity (rotation
+    about the optical axis and zoom) that best maps the current patch grid onto the coarse
+    matches, fitted per pair (cnstrain.model.refine.fit_similarity), so the two crops show the
+    surface in one orientation and size; the refiner's offset is rotated back. Its error grows
+    with the relative rotation (docs/results.md), which this removes from what it must learn."""
+
     match_certainty: bool = optional_key(False)
     """With ``refine``: a head on the refiner's last hidden layer (it sees both crops) giving
     the logit that the true landing point is within the refiner's reach (one patch of the
@@ -153,6 +160,10 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.representation must be one of {REPRESENTATIONS}, got {self.representation!r}")
         if not isinstance(self.refine, bool):
             raise ValueError(f"ModelConfig.refine must be true or false, got {self.refine!r}")
+        if not isinstance(self.refine_align, bool):
+            raise ValueError(f"ModelConfig.refine_align must be true or false, got {self.refine_align!r}")
+        if self.refine_align and not self.refine:
+            raise ValueError("ModelConfig.refine_align needs refine = true (it aligns the refiner's crops)")
         if not isinstance(self.match_certainty, bool):
             raise ValueError(f"ModelConfig.match_certainty must be true or false, got {self.match_certainty!r}")
         if self.match_certainty and not self.refine:

@@ -71,7 +71,7 @@ class CNSNet(nn.Module):
         self.register_buffer("std", torch.tensor(self.backbone.std).view(1, 3, 1, 1), persistent=False)
         self.matcher = MatchingTransformer(c.width, c.heads, c.matching_layers, c.mlp_ratio, c.rope_theta)
         if c.refine:
-            self.refiner = FineMatcher(c.refine_width, c.refine_crop)
+            self.refiner = FineMatcher(c.refine_width, c.refine_crop, c.refine_align)
             self.visibility = nn.Linear(c.width, 1)
             if c.match_certainty:
                 h = FineMatcher.HIDDEN
@@ -147,7 +147,8 @@ class CNSNet(nn.Module):
             S, confidence, log_S = score_matrix(f_cur, f_des, self.config.temperature, return_log=True)  # [B, N, N], [B, N]
             if self.config.refine:
                 # (3b) sub-patch refinement and visibility; the controller reads those.
-                refined, hidden = self.refiner(x[:B], x[B:], local_expectation(S, grid), grid, return_hidden=True)
+                refined, hidden = self.refiner(x[:B], x[B:], local_expectation(S, grid), grid, return_hidden=True,
+                                               weights=confidence)
                 vis_logit = self.visibility(f_cur).squeeze(-1).float()  # [B, N]
                 if self.config.match_certainty:
                     cert_logit = self.certainty(hidden).squeeze(-1).float()  # [B, N]

@@ -35,9 +35,9 @@ class FineMatcher(nn.Module):
     HIDDEN = 64
     """Width of the last hidden layer (what a ``match_certainty`` head reads)."""
 
-    def __init__(self, width: int = 32, crop: int = 40):
+    def __init__(self, width: int = 32, crop: int = 40, align: bool = False):
         super().__init__()
-        self.crop = crop
+        self.crop, self.align = crop, align
         c1, c2, c3 = max(width // 2, 8), width, 2 * width
         side = crop
         for _ in range(4):
@@ -48,33 +48,78 @@ class FineMatcher(nn.Module):
         self.net = nn.Sequential(_conv(6, c1, 2), _conv(c1, c2, 2), _conv(c2, c3, 2), _conv(c3, c3, 2), nn.Flatten(),
                                  nn.Linear(c3 * side * side, self.HIDDEN), nn.GELU(), head)
 
-    def crops(self, img: torch.Tensor, xy: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+    def crops(self, img: torch.Tensor, xy: torch.Tensor, grid: tuple[int, int], A: torch.Tensor | None = None) -> torch.Tensor:
         """img [B, 3, H, W], xy [B, N, 2] (patch units of ``grid``) -> [B, N, 3, crop, crop]:
         bilinear samples at 1-pixel spacing centred on each point (zeros outside the image);
-        at a point on a pixel corner they are exactly the pixels around it."""
+        at a point on a pixel corner they are exactly the pixels around it. With ``A``
+        [B, 2, 2] the sampling grid's offsets are mapped by A (pixel (u, v) of the crop is read
+        at the point + A (u, v)): a crop rotated and scaled with the image's content."""
         B, C, H, W = img.shape
         N, c = xy.shape[1], self.crop
         k = torch.arange(c, device=img.device, dtype=torch.float32) - (c - 1) / 2.0  # pixel offsets
         px = xy.float() * torch.tensor([W / grid[1], H / grid[0]], device=img.device)  # [B, N, 2] pixels
-        gx = px[..., 0, None, None] + k.view(1, 1, 1, c)  # [B, N, 1, c]
-        gy = px[..., 1, None, None] + k.view(1, 1, c, 1)  # [B, N, c, 1]
+        u, v = k.view(1, 1, 1, c), k.view(1, 1, c, 1)  # crop column, row offsets
+        if A is None:
+            gx, gy = px[..., 0, None, None] + u, px[..., 1, None, None] + v  # [B, N, 1, c], [B, N, c, 1]
+        else:
+            a = A.float().view(B, 1, 2, 2, 1, 1)
+            gx = px[..., 0, None, None] + a[:, :, 0, 0] * u + a[:, :, 0, 1] * v  # [B, N, c, c]
+            gy = px[..., 1, None, None] + a[:, :, 1, 0] * u + a[:, :, 1, 1] * v
         g = torch.stack([(2 * gx / W - 1).expand(B, N, c, c), (2 * gy / H - 1).expand(B, N, c, c)], dim=-1)
         out = F.grid_sample(img.float(), g.reshape(B, N * c, c, 2), align_corners=False)  # [B, C, N c, c]
         return out.view(B, C, N, c, c).permute(0, 2, 1, 3, 4)
 
     def forward(self, cur: torch.Tensor, des: torch.Tensor, coarse_xy: torch.Tensor, grid: tuple[int, int],
-                return_hidden: bool = False):
+                return_hidden: bool = False, weights: torch.Tensor | None = None):
         """cur, des: normalised images [B, 3, H, W]; coarse_xy [B, N, 2] (desired patch units,
         no gradient taken) -> refined matches [B, N, 2], differentiable in the refiner's weights
-        (and, with ``return_hidden``, the last hidden layer [B, N, HIDDEN] as well)."""
+        (and, with ``return_hidden``, the last hidden layer [B, N, HIDDEN] as well). With
+        ``align`` the desired crops are cut in the frame of :func:`fit_similarity` of the
+        coarse matches (``weights`` [B, N]: their confidence, default 1) and the regressed
+        offset is mapped back by it."""
         B, N = coarse_xy.shape[:2]
         coarse = coarse_xy.detach().float()
+        src = patch_positions(*grid, cur.device).expand(B, -1, -1)
         with torch.no_grad():
-            pair = torch.cat([self.crops(cur, patch_positions(*grid, cur.device).expand(B, -1, -1), grid),
-                              self.crops(des, coarse, grid)], dim=2)  # [B, N, 6, c, c]
+            A = fit_similarity(src, coarse, weights) if self.align else None
+            pair = torch.cat([self.crops(cur, src, grid), self.crops(des, coarse, grid, A)], dim=2)  # [B, N, 6, c, c]
         hidden = self.net[:-1](pair.reshape(B * N, *pair.shape[2:]))
-        refined = coarse + self.net[-1](hidden).view(B, N, 2).float()
+        offset = self.net[-1](hidden).view(B, N, 2).float()
+        if A is not None:
+            offset = offset @ A.transpose(1, 2)  # the crop frame's offset in the desired image
+        refined = coarse + offset
         return (refined, hidden.view(B, N, -1)) if return_hidden else refined
+
+
+def fit_similarity(src: torch.Tensor, dst: torch.Tensor, weights: torch.Tensor | None = None,
+                   iterations: int = 3, scale: float = 1.0) -> torch.Tensor:
+    """The rotation-and-zoom A [B, 2, 2] (A = s R(theta)) of the weighted least-squares
+    similarity dst ~ A src + t between point sets [B, N, 2] (translation fitted and dropped),
+    robust to outlying matches by iterative reweighting (Cauchy weights, residual ``scale`` in
+    the points' units). As complex numbers with the weighted means removed, a = src, b = dst:
+    z = sum w conj(a) b / sum w |a|^2. The zoom is clamped to [0.5, 2]; a pair with no weight
+    gets the identity."""
+    B, N, _ = src.shape
+    w0 = torch.ones(B, N, device=src.device) if weights is None else weights.detach().float()
+    w0 = torch.nan_to_num(w0 * torch.isfinite(dst).all(dim=-1), nan=0.0)
+    dst = torch.nan_to_num(dst.float(), nan=0.0)
+    src = src.float()
+    w = w0
+    eye = torch.eye(2, device=src.device).expand(B, 2, 2)
+    for _ in range(iterations):
+        wn = w / w.sum(dim=1, keepdim=True).clamp_min(1e-12)
+        a = src - (wn[..., None] * src).sum(dim=1, keepdim=True)
+        b = dst - (wn[..., None] * dst).sum(dim=1, keepdim=True)
+        den = (wn * (a * a).sum(-1)).sum(1).clamp_min(1e-12)
+        re = (wn * (a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1])).sum(1) / den
+        im = (wn * (a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0])).sum(1) / den
+        A = torch.stack([torch.stack([re, -im], -1), torch.stack([im, re], -1)], -2)  # [B, 2, 2]
+        r = (b - a @ A.transpose(1, 2)).norm(dim=-1)
+        w = w0 / (1.0 + (r / scale) ** 2)
+    s = torch.sqrt(re * re + im * im)
+    A = A * (s.clamp(0.5, 2.0) / s.clamp_min(1e-12))[:, None, None]
+    ok = (w0.sum(dim=1) > 1e-6) & (s > 1e-6)
+    return torch.where(ok[:, None, None], A, eye)
 
 
 def argmax_centres(S: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:

@@ -94,3 +94,33 @@ def test_policy_paths_resolve_to_the_latest_complete_checkpoint(tmp_path):
     res = evaluate_policy(str(run), bench, tmp_path / "nn", workers=1, hybrid=False, plots=False)
     assert res["label"] == "cnsv2 run/step-00000300 (PBVS only)"
     assert 1 <= res["episodes"][0]["steps"] <= 4 and res["summary"]["fps"] > 0
+
+
+def test_an_exported_policys_card_settings_apply_unless_overridden(tmp_path, capsys):
+    """A card's ``kalman`` (q, r) and ``arrive`` are how the policy runs by default; an explicit
+    option wins (``kalman=False`` / ``--no-kalman``); a broken card is one line naming it."""
+    from cnstrain.model import save_model
+    from cnstrain.policy import CardSettings, card_settings
+
+    d = tmp_path / "policy"
+    save_model(_tiny_model(), d / "model.safetensors")
+    assert card_settings(d / "model.safetensors") == CardSettings()  # no card: nothing applied
+    (d / "card.json").write_text(json.dumps({"kalman": {"q": 2.0, "r": 0.01}, "arrive": 0.5}))
+    assert card_settings(d / "model.safetensors") == CardSettings(0.5, (2.0, 0.01))
+    bench = build_benchmark(BenchRecipe(name="t-card", seed=7, episodes=1, camera=BenchCamera(64, 64),
+                                        loop=LoopConfig(max_steps=3, stop_patience=1)))
+    on = evaluate_policy(str(d), bench, None, workers=1, plots=False)
+    assert on["label"] == "cnsv2 policy (Kalman, arrive 0.5)"
+    assert on["options"]["kalman"] and (on["options"]["kalman_q"], on["options"]["kalman_r"]) == (2.0, 0.01)
+    off = evaluate_policy(str(d), bench, None, workers=1, plots=False, kalman=False, arrive=0.0)
+    assert off["label"] == "cnsv2 policy" and not off["options"]["kalman"]
+    mine = evaluate_policy(str(d), bench, None, workers=1, plots=False, kalman_r=0.5)
+    assert (mine["options"]["kalman_q"], mine["options"]["kalman_r"]) == (2.0, 0.5)
+    m = write_manifest(bench, tmp_path / "t-card.json")
+    (d / "card.json").write_text(json.dumps({"kalman": {"q": -1, "r": 0.01}}))
+    assert main(["eval", "--policy", str(d), "--bench", str(m), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    assert main(["eval", "--policy", str(d), "--bench", str(m), "--out", str(tmp_path / "o"), "--kalman-q", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and str(d / "card.json") in err[0] and "kalman" in err[0]
+    assert "--kalman-q must be positive" in err[1]
+    assert not (tmp_path / "o").exists()

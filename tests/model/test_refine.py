@@ -127,3 +127,71 @@ def test_the_controller_weighs_refined_matches_by_their_certainty():
 def test_match_certainty_needs_the_refiner():
     with pytest.raises(ValueError, match="match_certainty needs refine"):
         ModelConfig(match_certainty=True)
+
+
+def _similarity(theta_deg: float, zoom: float) -> torch.Tensor:
+    c, s = math.cos(math.radians(theta_deg)) * zoom, math.sin(math.radians(theta_deg)) * zoom
+    return torch.tensor([[c, -s], [s, c]])
+
+
+def test_fit_similarity_recovers_rotation_and_zoom_despite_outliers_and_unseen_points():
+    from cnstrain.model.refine import fit_similarity
+    from cnstrain.model.rope import patch_positions
+
+    g = torch.Generator().manual_seed(0)
+    src = patch_positions(8, 8)[None]  # [1, 64, 2]
+    A = _similarity(30.0, 1.2)
+    dst = src @ A.T + torch.tensor([0.3, -0.2])
+    dst[0, :6] = torch.rand(6, 2, generator=g) * 8  # six wrong matches
+    dst[0, 6:10] = float("nan")  # four unseen patches
+    got = fit_similarity(src, dst)[0]
+    assert torch.allclose(got, A, atol=1e-2)
+    plain = fit_similarity(src, dst, iterations=1)[0]  # one pass: plain least squares, pulled by the outliers
+    assert (plain - A).abs().max() > 2 * (got - A).abs().max()
+    # Zoom clamped to [0.5, 2]; no weight at all gives the identity.
+    big = fit_similarity(src, src @ _similarity(10.0, 3.0).T)[0]
+    assert torch.allclose(big, _similarity(10.0, 2.0), atol=1e-5)
+    assert torch.equal(fit_similarity(src, dst, torch.zeros(1, 64))[0], torch.eye(2))
+
+
+def test_aligned_crops_turn_with_the_sampling_frame():
+    """With A a quarter turn the crop at a pixel corner is the plain crop turned: exact pixels."""
+    torch.manual_seed(0)
+    img = torch.randn(1, 3, 64, 64)
+    m = FineMatcher(width=16, crop=8)
+    xy = torch.tensor([[[2.0, 1.5]]])  # on a pixel corner of a 4 x 4 grid of 16 px patches
+    plain = m.crops(img, xy, (4, 4))[0, 0]
+    assert torch.equal(m.crops(img, xy, (4, 4), torch.eye(2)[None]), m.crops(img, xy, (4, 4)))
+    turned = m.crops(img, xy, (4, 4), _similarity(90.0, 1.0)[None].round())[0, 0]
+    assert torch.allclose(turned, plain.flip(-1).transpose(-1, -2), atol=1e-5)
+
+
+def test_an_aligned_refiner_is_equivariant_to_turning_the_desired_image():
+    """Desired = current turned a quarter (a known map of every point): at the true matches the
+    aligned crops show the same pixels as a current-current pair, so the refiner's offset is that
+    pair's offset turned into the desired image's frame."""
+    torch.manual_seed(0)
+    cur = torch.randn(1, 3, 64, 64)
+    des = torch.rot90(cur, 1, dims=(-2, -1))  # des[i, j] = cur[j, W - 1 - i]: (x, y) -> (y, W - x)
+    m = FineMatcher(width=16, crop=16, align=True)
+    torch.nn.init.normal_(m.net[-1].weight, std=0.1)  # a head that does not start at zero
+    from cnstrain.model.rope import patch_positions
+
+    src = patch_positions(4, 4)[None]  # [1, 16, 2] patch centres, patch units
+    A = torch.tensor([[0.0, 1.0], [-1.0, 0.0]])
+    true = src @ A.T + torch.tensor([0.0, 4.0])
+    with torch.no_grad():
+        turned = m(cur, des, true, (4, 4)) - true
+        same = m(cur, cur, src, (4, 4)) - src
+    assert same.abs().max() > 1e-3
+    assert torch.allclose(turned, same @ A.T, atol=1e-4)
+    m.align = False  # without alignment the crops differ and so do the offsets
+    with torch.no_grad():
+        assert not torch.allclose(m(cur, des, true, (4, 4)) - true, same @ A.T, atol=1e-2)
+
+
+def test_refine_align_needs_the_refiner():
+    with pytest.raises(ValueError, match="refine_align needs refine"):
+        ModelConfig(refine_align=True)
+    with pytest.raises(ValueError, match="refine_align must be true or false"):
+        ModelConfig(refine=True, refine_align=1)

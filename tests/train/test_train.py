@@ -370,6 +370,14 @@ def test_export_writes_a_loadable_half_size_policy_with_its_card(dataset, tmp_pa
     assert NeuralPolicy.from_checkpoint(with_arrive).arrive == 0.05
     assert NeuralPolicy.from_checkpoint(with_arrive, arrive=0.0).arrive == 0.0
     assert "arrive" not in card and NeuralPolicy.from_checkpoint(out).arrive == 0.0
+    # So does the loop's Kalman smoothing (cnstrain eval applies it, tests/evaluate); and the
+    # export reproduces: the same run gives the same weights file, byte for byte.
+    from cnstrain.policy import card_settings
+
+    with_kalman = export_policy(run, tmp_path / "p4", kalman=(1.0, 1e-3))
+    assert json.loads((with_kalman / "card.json").read_text())["kalman"] == {"q": 1.0, "r": 1e-3}
+    assert card_settings(with_kalman / "model.safetensors").kalman == (1.0, 1e-3) and "kalman" not in card
+    assert (with_kalman / "model.safetensors").read_bytes() == (out / "model.safetensors").read_bytes()
     (tmp_path / "p3" / "card.json").write_text("{not json")
     with pytest.raises(UserError, match="card.json"):
         NeuralPolicy.from_checkpoint(with_arrive)
