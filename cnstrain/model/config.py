@@ -109,6 +109,14 @@ class ModelConfig:
     surface in one orientation and size; the refiner's offset is rotated back. Its error grows
     with the relative rotation (docs/results.md), which this removes from what it must learn."""
 
+    rotation_search: bool = optional_key(False)
+    """Match the current image against the desired one turned by 0, 90, 180 and 270 degrees
+    (exact pixel rotations) and keep, per pair, the turn with the highest mean dual-softmax
+    confidence, its S re-indexed to the desired image's own patches: the coarse matcher then
+    only ever sees the in-plane rotation left after the best quarter turn (within +-45 deg).
+    Four coarse passes instead of one; needs a square patch grid. With ``refine`` it is meant
+    with ``refine_align`` (the refiner's crops follow the turn)."""
+
     match_certainty: bool = optional_key(False)
     """With ``refine``: a head on the refiner's last hidden layer (it sees both crops) giving
     the logit that the true landing point is within the refiner's reach (one patch of the
@@ -164,6 +172,10 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.refine_align must be true or false, got {self.refine_align!r}")
         if self.refine_align and not self.refine:
             raise ValueError("ModelConfig.refine_align needs refine = true (it aligns the refiner's crops)")
+        if not isinstance(self.rotation_search, bool):
+            raise ValueError(f"ModelConfig.rotation_search must be true or false, got {self.rotation_search!r}")
+        if self.rotation_search and self.matches_from == "truth":
+            raise ValueError("ModelConfig.rotation_search needs learned matches (matches_from = 'learned')")
         if not isinstance(self.match_certainty, bool):
             raise ValueError(f"ModelConfig.match_certainty must be true or false, got {self.match_certainty!r}")
         if self.match_certainty and not self.refine:

@@ -195,3 +195,38 @@ def test_refine_align_needs_the_refiner():
         ModelConfig(refine_align=True)
     with pytest.raises(ValueError, match="refine_align must be true or false"):
         ModelConfig(refine=True, refine_align=1)
+
+
+def test_rotation_search_makes_the_matches_equivariant_to_quarter_turns_of_the_desired_image():
+    """With the quarter-turn search (and no preference for the given orientation: margin 0) the
+    network sees the same four candidates whether or not the desired image was turned first, so
+    it keeps the same one: S re-indexed by the turn's patch permutation, and (with refine_align)
+    the refined matches mapped by the turn's point map. With an unbeatable margin it is the
+    network without the search."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(image_size=64, width=32, depth=1, heads=2, matching_layers=("self", "cross"), anchors=4,
+                      fine_width=8, controller_width=32, controller_depth=1, refine=True, refine_width=8,
+                      refine_crop=16, refine_align=True, rotation_search=True)
+    net = CNSNet(cfg).eval()
+    net.TURN_MARGIN = 0.0
+    torch.nn.init.normal_(net.refiner.net[-1].weight, std=0.1)
+    cur = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8)
+    des = torch.roll(cur, shifts=(5, -3), dims=(-2, -1))
+    turned = torch.rot90(des, 1, dims=(-2, -1))  # (x, y) -> (y, 4 - x) in patch units
+    with torch.no_grad():
+        a, b = net(cur, des), net(cur, turned)
+    perm = torch.rot90(torch.arange(16).view(4, 4), 1).flatten()  # own patch at each turned position
+    assert torch.allclose(b.log_scores[..., torch.argsort(perm)], a.log_scores, atol=1e-4)
+    want = torch.stack([a.refined_xy[..., 1], 4 - a.refined_xy[..., 0]], dim=-1)
+    assert torch.allclose(b.refined_xy, want, atol=1e-3)
+    plain = CNSNet(ModelConfig(**{**cfg.to_dict(), "rotation_search": False}))
+    plain.load_state_dict(net.state_dict())
+    with torch.no_grad():
+        c = plain.eval()(cur, turned)
+    assert not torch.allclose(c.refined_xy, want, atol=1e-2)
+    net.TURN_MARGIN = 1e9
+    with torch.no_grad():
+        d = net(cur, turned)
+    assert torch.allclose(d.log_scores, c.log_scores, atol=1e-5) and torch.allclose(d.refined_xy, c.refined_xy, atol=1e-5)
+    with pytest.raises(ValueError, match="square patch grid"):
+        net(torch.zeros(1, 3, 64, 32, dtype=torch.uint8), torch.zeros(1, 3, 64, 32, dtype=torch.uint8))
