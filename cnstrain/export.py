@@ -72,14 +72,45 @@ def _stages(recipe: dict) -> list[dict]:
     return chain
 
 
+def with_model_settings(model, settings: list[str], where: Path):
+    """``model`` with ModelConfig keys changed at inference (``KEY=VALUE``, the value read as
+    TOML): only keys that leave every weight's name and shape as they are (how the network runs,
+    not what it learnt: ``rotation_search``, say); anything else is a UserError naming ``where``."""
+    import dataclasses
+
+    from cnsdata.config import parse_override
+
+    from .model import CNSNet
+
+    if not settings:
+        return model
+    changes = {}
+    for text in settings:
+        path, value = parse_override(text)
+        if len(path) != 1 or path[0] not in {f.name for f in dataclasses.fields(model.config)}:
+            raise UserError(f"--model {text!r}: not a model config key", where)
+        changes[path[0]] = value
+    try:
+        config = dataclasses.replace(model.config, **changes)
+    except (ValueError, TypeError) as exc:
+        raise UserError(f"--model: {exc}", where) from None
+    new = CNSNet(config, load_pretrained=False)
+    mine, theirs = model.state_dict(), new.state_dict()
+    if set(mine) != set(theirs) or any(mine[k].shape != theirs[k].shape for k in mine):
+        raise UserError(f"--model {', '.join(settings)}: changes the network's weights (only settings of how it runs can change here)", where)
+    new.load_state_dict(mine)
+    return new.to(next(model.parameters()).dtype).eval()
+
+
 def export_policy(run: str | Path, out: str | Path, results: list[str] = (), half: bool = True, arrive: float = 0.0,
-                  kalman: tuple[float, float] | None = None) -> Path:
+                  kalman: tuple[float, float] | None = None, model_settings: list[str] = ()) -> Path:
     """Write the run's latest weights (fp16 unless ``half`` is False), its recipe and a card.
     The card also says how the policy is meant to run (:class:`cnstrain.policy.CardSettings`,
     what ``cnstrain eval`` applies unless told otherwise): ``arrive`` (> 0), its arrival
     threshold (``cnstrain val --arrival`` suggests one; also read by
     :meth:`cnstrain.policy.NeuralPolicy.from_checkpoint`), and ``kalman`` (q, r), the loop's
-    Kalman smoothing of its command."""
+    Kalman smoothing of its command. ``model_settings`` (``KEY=VALUE``) change model config keys
+    that leave the weights as they are (:func:`with_model_settings`); the card lists them."""
     import torch
 
     from cnsdata.config import recipe_hash
@@ -95,7 +126,7 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
     if not rj.is_file():
         raise UserError("not a training run (no recipe.json)", run)
     recipe = json.loads(rj.read_text())
-    model = load_model(weights)
+    model = with_model_settings(load_model(weights), list(model_settings), run)
     if half:
         model = model.to(torch.float16)
     out.mkdir(parents=True, exist_ok=True)
@@ -129,6 +160,8 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
         card["arrive"] = float(arrive)
     if kalman is not None:
         card["kalman"] = {"q": float(kalman[0]), "r": float(kalman[1])}
+    if model_settings:
+        card["model_settings"] = list(model_settings)
     atomic_write_bytes(out / "recipe.json", (json.dumps(recipe, indent=1, sort_keys=True) + "\n").encode())
     atomic_write_bytes(out / "card.json", (json.dumps(card, indent=1, sort_keys=True) + "\n").encode())
     return out
@@ -144,6 +177,9 @@ def configure_parser(p) -> None:
     p.add_argument("--kalman", action="store_true",
                    help="the policy runs with the loop's Kalman smoothing of its command (stored in card.json; "
                         "cnstrain eval applies it unless given --no-kalman)")
+    p.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
+                   help="change a model config key that leaves the weights as they are (e.g. rotation_search=true); "
+                        "repeatable, listed in card.json")
     p.add_argument("--kalman-q", type=float, default=1.0, help="with --kalman: its process noise (default 1)")
     p.add_argument("--kalman-r", type=float, default=1e-3, help="with --kalman: its measurement noise (default 1e-3)")
 
@@ -154,6 +190,7 @@ def run(args) -> int:
     if not (args.kalman_q > 0 and args.kalman_r > 0):
         raise UserError(f"--kalman-q and --kalman-r must be positive, got {args.kalman_q} and {args.kalman_r}")
     kalman = (args.kalman_q, args.kalman_r) if args.kalman else None
-    out = export_policy(args.run, args.out, args.results, half=not args.fp32, arrive=args.arrive, kalman=kalman)
+    out = export_policy(args.run, args.out, args.results, half=not args.fp32, arrive=args.arrive, kalman=kalman,
+                        model_settings=args.model)
     print(f"cnstrain export: wrote {out}/model.safetensors, recipe.json and card.json")
     return 0

@@ -378,6 +378,17 @@ def test_export_writes_a_loadable_half_size_policy_with_its_card(dataset, tmp_pa
     assert json.loads((with_kalman / "card.json").read_text())["kalman"] == {"q": 1.0, "r": 1e-3}
     assert card_settings(with_kalman / "model.safetensors").kalman == (1.0, 1e-3) and "kalman" not in card
     assert (with_kalman / "model.safetensors").read_bytes() == (out / "model.safetensors").read_bytes()
+    # Settings of how the network runs can change at export; the weights stay; others are refused.
+    searched = export_policy(run, tmp_path / "p5", model_settings=["rotation_search=true"])
+    turned = load_model(searched / "model.safetensors")
+    assert turned.config.rotation_search and not half.config.rotation_search
+    assert all(torch.equal(a, b) for a, b in zip(turned.state_dict().values(), half.state_dict().values()))
+    assert json.loads((searched / "card.json").read_text())["model_settings"] == ["rotation_search=true"]
+    for bad, message in (("refine=true", "changes the network's weights"), ("no_such_key=1", "not a model config key"),
+                         ("rotation_search=3", "rotation_search must be true or false")):
+        with pytest.raises(UserError, match=message):
+            export_policy(run, tmp_path / "p6", model_settings=[bad])
+    assert not (tmp_path / "p6").exists()
     (tmp_path / "p3" / "card.json").write_text("{not json")
     with pytest.raises(UserError, match="card.json"):
         NeuralPolicy.from_checkpoint(with_arrive)
