@@ -140,6 +140,72 @@ def constant_baseline(recipe) -> dict:
             "log_norm": l_const, "direction": [float(x) for x in mean_dir]}
 
 
+MATCH_TAIL_PX = 6.0
+"""``--match-oracle``: a refined match in the refiner's reach is in the tail beyond this many
+pixels (at the network's resolution) of the truth."""
+
+
+@torch.no_grad()
+def match_oracle_table(model, recipe) -> dict:
+    """What limits a refined-match policy's direction term: on the validation batches, the
+    trained controller (:meth:`cnstrain.model.CNSNet.control`) fed the network's own refined
+    matches with classes of them swapped for the exact ones (where seen): the coarse misses
+    (seen patches whose coarse match is out of the refiner's reach), the refiner's tail (in
+    reach, more than MATCH_TAIL_PX pixels off), both, every seen one; the weights stay the
+    network's own unless said. Also the shares of those classes, the refined matches' median
+    error in reach, and the weight the network gives unseen patches. A class whose swap brings
+    the direction term down most is where the matches fall short."""
+    import torch.nn.functional as F
+
+    from .losses import in_window
+
+    if not model.config.refine:
+        raise UserError("--match-oracle needs a model with refined matches (model.refine = true)")
+    it = Streams(recipe, 0, 1).val_iter()
+    if it is None:
+        raise UserError("the recipe's data sources have no val samples")
+    patch = model.config.patch
+    names = ("own", "coarse misses exact", "refiner tail exact", "both exact", "every seen match exact",
+             "every seen match exact, weight 1 where seen, 0 elsewhere")
+    sums, pairs = dict.fromkeys(names, 0.0), 0
+    counts = dict(seen=0, out_of_reach=0, in_reach=0, tail=0, unseen=0)
+    unseen_weight, errors = 0.0, []
+    for i, b in enumerate(it):
+        if i >= recipe.train.val_batches:
+            break
+        cur, des, truth, label = b["current"], b["desired"], b["match_xy"], b["label"].float()
+        out = model(cur, des, truth)
+        seen = torch.isfinite(truth).all(dim=-1)
+        reach = in_window(out, truth)
+        err = (out.refined_xy - torch.nan_to_num(truth)).norm(dim=-1) * patch
+        tail = reach & (err > MATCH_TAIL_PX)
+        miss = seen & ~reach
+        logit = out.certainty_logit if out.certainty_logit is not None else out.visibility_logit
+        w = torch.sigmoid(logit)
+        exact = torch.where(seen.unsqueeze(-1), torch.nan_to_num(truth), out.refined_xy)
+        swap = lambda mask: torch.where(mask.unsqueeze(-1), exact, out.refined_xy)  # noqa: E731
+        for name, (xy, weight) in zip(names, ((out.refined_xy, w), (swap(miss), w), (swap(tail), w), (swap(miss | tail), w),
+                                              (exact, w), (exact, seen.float()))):
+            _, direction = model.control(cur, des, xy, weight)
+            sums[name] += float((1.0 - F.cosine_similarity(direction.float(), label, dim=-1, eps=1e-12)).sum())
+        pairs += len(label)
+        counts["seen"] += int(seen.sum())
+        counts["out_of_reach"] += int(miss.sum())
+        counts["in_reach"] += int(reach.sum())
+        counts["tail"] += int(tail.sum())
+        counts["unseen"] += int((~seen).sum())
+        unseen_weight += float(w[~seen].sum())
+        errors.append(err[reach])
+    if pairs == 0:
+        raise UserError("the recipe's data sources have no val samples")
+    e = torch.cat(errors)
+    return {"pairs": pairs, "direction": {k: v / pairs for k, v in sums.items()},
+            "out_of_reach_share_of_seen": counts["out_of_reach"] / max(1, counts["seen"]),
+            "tail_share_of_in_reach": counts["tail"] / max(1, counts["in_reach"]),
+            "refined_px_median_in_reach": float(e.median()) if e.numel() else float("nan"),
+            "mean_weight_unseen": unseen_weight / max(1, counts["unseen"]), "tail_px": MATCH_TAIL_PX}
+
+
 def configure_parser(p) -> None:
     p.add_argument("recipe", help="training recipe whose data and validation settings to use")
     p.add_argument("weights", nargs="*", help="run directory, checkpoint folder or model.safetensors")
@@ -149,6 +215,9 @@ def configure_parser(p) -> None:
     p.add_argument("--arrival", action="store_true",
                    help="also score the predicted speed as an arrival test (precision and recall of "
                         "'below a threshold' against the success tolerance) and suggest --arrive")
+    p.add_argument("--match-oracle", action="store_true",
+                   help="refined-match policies: the direction term with classes of the refined matches "
+                        "swapped for the exact ones (what limits it)")
     p.add_argument("--json", action="store_true", help="one JSON object per line")
 
 
@@ -160,6 +229,10 @@ def run(args) -> int:
         recipe = load_train_recipe(args.recipe, list(args.set))
         for row in rows:
             row["arrival"] = arrival_table(load_model(row["weights"]), recipe)
+    if args.match_oracle:
+        recipe = load_train_recipe(args.recipe, list(args.set))
+        for row in rows:
+            row["match_oracle"] = match_oracle_table(load_model(row["weights"]), recipe)
     if args.constant:
         rows.append(constant_baseline(load_train_recipe(args.recipe, list(args.set))))
     for row in rows:
@@ -175,4 +248,11 @@ def run(args) -> int:
                 for t in a["thresholds"]:
                     print(f"    speed < {t['arrive']:<5g} {t['below']:.3f} of pairs, precision {t['precision']:.3f}, recall {t['recall']:.3f}")
                 print(f"  suggested --arrive {a['suggested']:g}")
+            if "match_oracle" in row:
+                m = row["match_oracle"]
+                print(f"  match oracle on {m['pairs']} pairs: out of reach {m['out_of_reach_share_of_seen']:.3f} of seen, "
+                      f"tail (> {m['tail_px']:g} px) {m['tail_share_of_in_reach']:.3f} of in reach, median error in reach "
+                      f"{m['refined_px_median_in_reach']:.2f} px, mean weight on unseen patches {m['mean_weight_unseen']:.2f}")
+                for name, value in m["direction"].items():
+                    print(f"    dir {value:.4f}  {name}")
     return 0

@@ -173,6 +173,14 @@ class CNSNet(nn.Module):
                 S = torch.where(seen.unsqueeze(-1) > 0, mix, S)
             if ctrl_xy is None:
                 ctrl_xy, ctrl_w = local_expectation(S, grid), confidence
+        log_norm, direction = self._control(x, grid, S, ctrl_xy, ctrl_w)
+        return ServoOutput(log_norm, direction, S, confidence, grid, log_S, refined, vis_logit, cert_logit)
+
+    def _control(self, x, grid, S, ctrl_xy, ctrl_w):
+        """Steps (4)-(6) on normalised images x [2B, 3, H, W] (current then desired) and the score
+        matrix S the controller reads; the "error" head also reads the matches ctrl_xy and their
+        weights ctrl_w. -> (log_norm [B], direction [B, 6])."""
+        B = x.shape[0] // 2
         # (4) the conditioning representation (fp32).
         rep = self.representation(S, grid)  # [B, R, H16, W16]
         # (5) fine features and fusion.
@@ -181,10 +189,20 @@ class CNSNet(nn.Module):
         fused = self.fusion(rep, fine[:B], fine[B:], coords)  # [B, C', H16, W16]
         # (6) the controller.
         if self.config.controller_head == "error":
-            log_norm, direction = self.controller(fused, displacements(ctrl_xy, grid), ctrl_w)
-        else:
-            log_norm, direction = self.controller(fused)
-        return ServoOutput(log_norm, direction, S, confidence, grid, log_S, refined, vis_logit, cert_logit)
+            return self.controller(fused, displacements(ctrl_xy, grid), ctrl_w)
+        return self.controller(fused)
+
+    def control(self, current: torch.Tensor, desired: torch.Tensor, match_xy: torch.Tensor, weights: torch.Tensor):
+        """The controller (steps 4-6) on given matches instead of the network's own: ``match_xy``
+        [B, N, 2] (desired patch units, finite), ``weights`` [B, N], read as the refined matches
+        and their weights are (the bilinear S of the matches times the weights). For diagnostics:
+        what the trained controller makes of other matches (``cnstrain val --match-oracle``).
+        -> (log_norm [B], direction [B, 6])."""
+        B, _, H, W = current.shape
+        grid = (H // self.config.patch, W // self.config.patch)
+        x = self.normalise(torch.cat([current, desired], dim=0))
+        xy, w = match_xy.to(x.device).float(), weights.to(x.device).float()
+        return self._control(x, grid, true_score_matrix(xy, grid)[0] * w.unsqueeze(-1), xy, w)
 
     TURN_MARGIN = 0.25
     """``rotation_search``: a quarter turn replaces the desired image as given only when its

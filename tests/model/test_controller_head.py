@@ -96,3 +96,23 @@ def test_error_head_through_the_network(kind):
 def test_unknown_controller_head_is_refused():
     with pytest.raises(ValueError, match="controller_head"):
         ModelConfig(controller_head="mean")
+
+
+@pytest.mark.parametrize("head", ["error", "pooled"])
+def test_control_on_the_networks_own_matches_is_its_forward(head):
+    """CNSNet.control (the controller on given matches) fed the network's own refined matches
+    and weights gives exactly what the forward pass gives."""
+    from cnstrain.model import CNSNet, ModelConfig
+
+    torch.manual_seed(0)
+    net = CNSNet(ModelConfig(image_size=64, width=32, depth=1, heads=2, matching_layers=("self", "cross"), anchors=4,
+                             fine_width=8, controller_width=32, controller_depth=1, refine=True, refine_width=8,
+                             refine_crop=16, controller_head=head)).eval()
+    torch.nn.init.normal_(net.refiner.net[-1].weight, std=0.1)
+    cur, des = (torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8) for _ in range(2))
+    with torch.no_grad():
+        out = net(cur, des)
+        ln, d = net.control(cur, des, out.refined_xy, torch.sigmoid(out.visibility_logit))
+        ln2, d2 = net.control(cur, des, out.refined_xy + 0.3, torch.sigmoid(out.visibility_logit))
+    assert torch.allclose(ln, out.log_norm, atol=1e-6) and torch.allclose(d, out.direction, atol=1e-6)
+    assert not torch.allclose(d2, d, atol=1e-4)  # it does read the matches it is given

@@ -392,3 +392,43 @@ def test_export_writes_a_loadable_half_size_policy_with_its_card(dataset, tmp_pa
     (tmp_path / "p3" / "card.json").write_text("{not json")
     with pytest.raises(UserError, match="card.json"):
         NeuralPolicy.from_checkpoint(with_arrive)
+
+
+def test_match_oracle_table_against_a_direct_computation(depth_dataset, tmp_path):
+    """cnstrain val --match-oracle: the trained controller's direction term on the network's own
+    refined matches equals the validation's, and on the exact matches (where seen) what the
+    controller gives them directly; the class shares are shares. A model without a refiner is
+    refused."""
+    import numpy as np
+    import torch.nn.functional as F
+
+    from cnstrain.model import CNSNet, ModelConfig
+    from cnstrain.train import Streams
+    from cnstrain.val import match_oracle_table
+
+    sets = overrides(depth_dataset, "train.val_batches=2", "data.matches=true", "model.refine=true",
+                     'model.controller_head="error"', "model.refine_crop=16", "model.refine_width=8")
+    recipe = load_train_recipe(TINY_P, sets)
+    torch.manual_seed(0)
+    model = CNSNet(recipe.model).eval()
+    torch.nn.init.normal_(model.refiner.net[-1].weight, std=0.3)
+    got = match_oracle_table(model, recipe)
+    own, exact = [], []
+    with torch.no_grad():
+        for i, b in enumerate(Streams(recipe, 0, 1).val_iter()):
+            if i >= 2:
+                break
+            out = model(b["current"], b["desired"], b["match_xy"])
+            cos = F.cosine_similarity(out.direction, b["label"].float(), dim=-1)
+            own.append((1 - cos).numpy())
+            seen = torch.isfinite(b["match_xy"]).all(-1, keepdim=True)
+            xy = torch.where(seen, torch.nan_to_num(b["match_xy"]), out.refined_xy)
+            _, d = model.control(b["current"], b["desired"], xy, torch.sigmoid(out.visibility_logit))
+            exact.append((1 - F.cosine_similarity(d, b["label"].float(), dim=-1)).numpy())
+    assert got["pairs"] == len(np.concatenate(own))
+    assert got["direction"]["own"] == pytest.approx(np.concatenate(own).mean(), abs=1e-5)
+    assert got["direction"]["every seen match exact"] == pytest.approx(np.concatenate(exact).mean(), abs=1e-5)
+    for key in ("out_of_reach_share_of_seen", "tail_share_of_in_reach", "mean_weight_unseen"):
+        assert 0.0 <= got[key] <= 1.0
+    with pytest.raises(UserError, match="model.refine"):
+        match_oracle_table(CNSNet(ModelConfig(**{**recipe.model.to_dict(), "refine": False})), recipe)
