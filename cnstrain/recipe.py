@@ -18,7 +18,7 @@ from cnsdata.errors import ConfigError
 
 from .model.config import ModelConfig
 
-MAX_EXTENDS = 8
+MAX_EXTENDS = 16
 
 
 @dataclass(frozen=True)
