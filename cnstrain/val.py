@@ -177,14 +177,15 @@ def match_oracle_table(model, recipe) -> dict:
         out = model(cur, des, truth)
         seen = torch.isfinite(truth).all(dim=-1)
         reach = in_window(out, truth)
-        err = (out.refined_xy - torch.nan_to_num(truth)).norm(dim=-1) * patch
+        own = out.polished_xy if out.polished_xy is not None else out.refined_xy  # what the controller reads
+        err = (own - torch.nan_to_num(truth)).norm(dim=-1) * patch
         tail = reach & (err > MATCH_TAIL_PX)
         miss = seen & ~reach
         logit = out.certainty_logit if out.certainty_logit is not None else out.visibility_logit
         w = torch.sigmoid(logit)
-        exact = torch.where(seen.unsqueeze(-1), torch.nan_to_num(truth), out.refined_xy)
-        swap = lambda mask: torch.where(mask.unsqueeze(-1), exact, out.refined_xy)  # noqa: E731
-        for name, (xy, weight) in zip(names, ((out.refined_xy, w), (swap(miss), w), (swap(tail), w), (swap(miss | tail), w),
+        exact = torch.where(seen.unsqueeze(-1), torch.nan_to_num(truth), own)
+        swap = lambda mask: torch.where(mask.unsqueeze(-1), exact, own)  # noqa: E731
+        for name, (xy, weight) in zip(names, ((own, w), (swap(miss), w), (swap(tail), w), (swap(miss | tail), w),
                                               (exact, w), (exact, seen.float()))):
             _, direction = model.control(cur, des, xy, weight)
             sums[name] += float((1.0 - F.cosine_similarity(direction.float(), label, dim=-1, eps=1e-12)).sum())

@@ -109,6 +109,14 @@ class ModelConfig:
     surface in one orientation and size; the refiner's offset is rotated back. Its error grows
     with the relative rotation (docs/results.md), which this removes from what it must learn."""
 
+    refine_lk: bool = optional_key(False)
+    """With ``refine``: polish the refined matches by pyramidal Lucas-Kanade tracking of each
+    current patch centre into the desired image warped by the pair's similarity fit
+    (cnstrain.model.refine.lucas_kanade_polish; OpenCV, no weights, no gradient); the
+    controller reads the polished matches. The refiner regresses the conditional mean of the
+    offset (its prediction correlates 0.43 with the truth on the near val pairs), the tracker
+    finds the pixels' own alignment (docs/results.md)."""
+
     rotation_search: bool = optional_key(False)
     """Match the current image against the desired one turned by 0, 90, 180 and 270 degrees
     (exact pixel rotations) and keep, per pair, the turn with the highest mean dual-softmax
@@ -172,6 +180,10 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.refine_align must be true or false, got {self.refine_align!r}")
         if self.refine_align and not self.refine:
             raise ValueError("ModelConfig.refine_align needs refine = true (it aligns the refiner's crops)")
+        if not isinstance(self.refine_lk, bool):
+            raise ValueError(f"ModelConfig.refine_lk must be true or false, got {self.refine_lk!r}")
+        if self.refine_lk and not self.refine:
+            raise ValueError("ModelConfig.refine_lk needs refine = true (it polishes the refined matches)")
         if not isinstance(self.rotation_search, bool):
             raise ValueError(f"ModelConfig.rotation_search must be true or false, got {self.rotation_search!r}")
         if self.rotation_search and self.matches_from == "truth":

@@ -18,7 +18,7 @@ from .config import ModelConfig
 from .controller import Controller, displacements
 from .fine import FineCNN, Fusion
 from .matching import MatchingTransformer, score_matrix, true_score_matrix
-from .refine import FineMatcher, local_expectation
+from .refine import FineMatcher, local_expectation, lucas_kanade_polish
 from .pretrained import PretrainedBackbone, TimmViTB16, load_timm_vit_b16
 from .representation import representation_channels, representation_M, representation_P, representation_S
 from .rope import patch_positions
@@ -45,6 +45,9 @@ class ServoOutput(NamedTuple):
     certainty_logit: torch.Tensor | None = None
     """[B, N_c] logit that the refined match of patch i is within the refiner's reach of the
     truth (``model.match_certainty``)."""
+    polished_xy: torch.Tensor | None = None
+    """[B, N_c, 2] the refined matches polished by Lucas-Kanade tracking (``model.refine_lk``),
+    desired patch units, no gradient: what the controller reads then."""
 
     def velocity(self) -> torch.Tensor:
         """[B, 6] normalised velocity sigma(l) dir / |dir|."""
@@ -128,7 +131,7 @@ class CNSNet(nn.Module):
             raise ValueError(f"image size {H} x {W} is not a multiple of the patch {p}")
         grid = (H // p, W // p)
         x = self.normalise(torch.cat([current, desired], dim=0))  # [2B, 3, H, W]
-        refined = vis_logit = cert_logit = None
+        refined = vis_logit = cert_logit = polished = None
         ctrl_xy = ctrl_w = None  # the matches the "error" head reads: [B, N, 2] patch units, [B, N]
 
         if self.config.matches_from == "truth":
@@ -156,6 +159,8 @@ class CNSNet(nn.Module):
                     cert_logit = self.certainty(hidden).squeeze(-1).float()  # [B, N]
                 ctrl_xy = refined.detach()
                 ctrl_w = torch.sigmoid((vis_logit if cert_logit is None else cert_logit).detach())
+                if self.config.refine_lk:
+                    polished = ctrl_xy = lucas_kanade_polish(current, desired, ctrl_xy, grid, ctrl_w)
                 S_ctrl = true_score_matrix(ctrl_xy, grid)[0] * ctrl_w.unsqueeze(-1)
                 if teacher > 0.0:
                     if match_xy is None:
@@ -174,7 +179,7 @@ class CNSNet(nn.Module):
             if ctrl_xy is None:
                 ctrl_xy, ctrl_w = local_expectation(S, grid), confidence
         log_norm, direction = self._control(x, grid, S, ctrl_xy, ctrl_w)
-        return ServoOutput(log_norm, direction, S, confidence, grid, log_S, refined, vis_logit, cert_logit)
+        return ServoOutput(log_norm, direction, S, confidence, grid, log_S, refined, vis_logit, cert_logit, polished)
 
     def _control(self, x, grid, S, ctrl_xy, ctrl_w):
         """Steps (4)-(6) on normalised images x [2B, 3, H, W] (current then desired) and the score

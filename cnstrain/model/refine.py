@@ -92,13 +92,13 @@ class FineMatcher(nn.Module):
 
 
 def fit_similarity(src: torch.Tensor, dst: torch.Tensor, weights: torch.Tensor | None = None,
-                   iterations: int = 3, scale: float = 1.0) -> torch.Tensor:
+                   iterations: int = 3, scale: float = 1.0, return_translation: bool = False):
     """The rotation-and-zoom A [B, 2, 2] (A = s R(theta)) of the weighted least-squares
-    similarity dst ~ A src + t between point sets [B, N, 2] (translation fitted and dropped),
-    robust to outlying matches by iterative reweighting (Cauchy weights, residual ``scale`` in
-    the points' units). As complex numbers with the weighted means removed, a = src, b = dst:
-    z = sum w conj(a) b / sum w |a|^2. The zoom is clamped to [0.5, 2]; a pair with no weight
-    gets the identity."""
+    similarity dst ~ A src + t between point sets [B, N, 2] (translation fitted and dropped
+    unless ``return_translation``: then (A, t [B, 2])), robust to outlying matches by iterative
+    reweighting (Cauchy weights, residual ``scale`` in the points' units). As complex numbers
+    with the weighted means removed, a = src, b = dst: z = sum w conj(a) b / sum w |a|^2. The
+    zoom is clamped to [0.5, 2]; a pair with no weight gets the identity (and t = 0)."""
     B, N, _ = src.shape
     w0 = torch.ones(B, N, device=src.device) if weights is None else weights.detach().float()
     w0 = torch.nan_to_num(w0 * torch.isfinite(dst).all(dim=-1), nan=0.0)
@@ -119,7 +119,67 @@ def fit_similarity(src: torch.Tensor, dst: torch.Tensor, weights: torch.Tensor |
     s = torch.sqrt(re * re + im * im)
     A = A * (s.clamp(0.5, 2.0) / s.clamp_min(1e-12))[:, None, None]
     ok = (w0.sum(dim=1) > 1e-6) & (s > 1e-6)
-    return torch.where(ok[:, None, None], A, eye)
+    A = torch.where(ok[:, None, None], A, eye)
+    if not return_translation:
+        return A
+    wn = (w / w.sum(dim=1, keepdim=True).clamp_min(1e-12))[..., None]
+    t = (wn * dst).sum(dim=1) - ((wn * src).sum(dim=1, keepdim=True) @ A.transpose(1, 2)).squeeze(1)
+    return A, torch.where(ok[:, None], t, torch.zeros_like(t))
+
+
+LK_WINDOW = 15
+"""``lucas_kanade_polish``: side in pixels of the Lucas-Kanade window (at the network's
+resolution). Chosen on the near val pairs (docs/results.md): 11, 15 and 21 px windows give
+median errors 2.1, 1.9 and 1.9 px, 15 the lowest direction term."""
+LK_LEVELS = 2
+"""``lucas_kanade_polish``: pyramid levels above the image itself."""
+
+
+@torch.no_grad()
+def lucas_kanade_polish(current: torch.Tensor, desired: torch.Tensor, xy: torch.Tensor, grid: tuple[int, int],
+                        weights: torch.Tensor | None = None, reach: float = 1.0) -> torch.Tensor:
+    """The matches ``xy`` [B, N, 2] (desired patch units, current patch i's at row i) polished by
+    pyramidal Lucas-Kanade tracking (OpenCV) of each current patch centre into the desired image,
+    started at its match. The desired image is first warped into the current image's frame by
+    the pair's robust similarity fit of the matches (:func:`fit_similarity` with ``weights``
+    [B, N]), so that the translational tracker sees the in-plane rotation and zoom removed;
+    the tracked point is mapped back. A point the tracker loses, or moves more than ``reach``
+    patches from its match along either axis, keeps its match. ``current``, ``desired``: RGB
+    images [B, 3, H, W], 0-255 (uint8 or float). No gradient; -> [B, N, 2] on ``xy``'s device."""
+    import cv2
+    import numpy as np
+
+    B, N, _ = xy.shape
+    H, W = current.shape[-2:]
+    if grid[0] * grid[1] != N:
+        raise ValueError(f"{N} matches for a {grid[0]} x {grid[1]} patch grid")
+    scale = np.array([W / grid[1], H / grid[0]])  # pixels per patch unit, x and y
+    src = patch_positions(*grid, xy.device).expand(B, -1, -1)
+    A, t = fit_similarity(src * torch.tensor(scale, device=xy.device, dtype=torch.float32),
+                          xy.float() * torch.tensor(scale, device=xy.device, dtype=torch.float32),
+                          weights, scale=float(scale.mean()), return_translation=True)
+    A, t = A.double().cpu().numpy(), t.double().cpu().numpy()
+    gray = lambda img: cv2.cvtColor(np.ascontiguousarray(img.permute(1, 2, 0).cpu().numpy().clip(0, 255).astype(np.uint8)), cv2.COLOR_RGB2GRAY)  # noqa: E731
+    p_cur = (src[0].double().cpu().numpy() * scale - 0.5).astype(np.float32).reshape(-1, 1, 2)  # OpenCV: pixel centres at integers
+    q = xy.double().cpu().numpy() * scale  # [B, N, 2] desired pixels, centres at +0.5
+    out = q.copy()
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
+    for b in range(B):
+        Ab, tb = A[b], t[b]
+        if abs(np.linalg.det(Ab)) < 1e-9:
+            continue
+        # the desired image in the current one's frame: D'(x) = D(A x + t), in OpenCV's pixel convention
+        M = np.concatenate([Ab, (tb + Ab @ np.full(2, 0.5) - 0.5)[:, None]], axis=1)
+        des_w = cv2.warpAffine(gray(desired[b]), M, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_REPLICATE)
+        start = (np.linalg.solve(Ab, (q[b] - tb).T).T - 0.5).astype(np.float32).reshape(-1, 1, 2)
+        tracked, status, _err = cv2.calcOpticalFlowPyrLK(gray(current[b]), des_w, p_cur, start.copy(), winSize=(LK_WINDOW, LK_WINDOW),
+                                                         maxLevel=LK_LEVELS, criteria=criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        back = (tracked.reshape(-1, 2).astype(np.float64) + 0.5) @ Ab.T + tb
+        ok = status.reshape(-1).astype(bool) & np.isfinite(back).all(axis=1)
+        ok &= (np.abs(back - q[b]) <= reach * scale).all(axis=1)
+        out[b, ok] = back[ok]
+    return torch.from_numpy(out / scale).to(xy.device, torch.float32)
 
 
 def argmax_centres(S: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:

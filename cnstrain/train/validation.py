@@ -43,7 +43,8 @@ def validation_loss(model, loader_factory, recipe: TrainRecipe, device) -> dict 
     ``val_loss_norm``, ``val_loss_dir``, and with ground-truth matches ``val_loss_match`` and
     ``val_match_acc`` (share of seen patches matched within one patch); with a refiner also
     ``val_loss_refine``, ``val_loss_vis``, ``val_refine_px`` / ``val_refine_px_median`` (end-point
-    error in model pixels of the refined matches in reach) and ``val_vis_acc``; with a match
+    error in model pixels of the refined matches in reach) and ``val_vis_acc``, with
+    ``model.refine_lk`` ``val_polish_px`` / ``val_polish_px_median`` (the same of the polished ones); with a match
     certainty head ``val_loss_cert`` and ``val_cert_acc`` (its logit's sign against "in reach").
 
     ``loader_factory()`` gives a fresh iterator over val batches, or None without val samples
@@ -54,7 +55,7 @@ def validation_loss(model, loader_factory, recipe: TrainRecipe, device) -> dict 
         return None
     model.eval()
     sums, n, hits, seen = {}, 0, 0.0, 0
-    errors, vis_hits, vis_n, cert_hits = [], 0, 0, 0
+    errors, polished, vis_hits, vis_n, cert_hits = [], [], 0, 0, 0
     w = recipe.loss
     with autocast_for(recipe, device):
         for i, batch in enumerate(it):
@@ -75,6 +76,8 @@ def validation_loss(model, loader_factory, recipe: TrainRecipe, device) -> dict 
                     hits, seen = hits + acc * m, seen + m
                 if out.refined_xy is not None:
                     errors.append(refine_errors(out, b["match_xy"]).cpu())
+                    if out.polished_xy is not None:
+                        polished.append(refine_errors(out._replace(refined_xy=out.polished_xy), b["match_xy"]).cpu())
                     truth = torch.isfinite(b["match_xy"]).all(dim=-1)
                     vis_hits += int(((out.visibility_logit > 0) == truth).sum())
                     vis_n += truth.numel()
@@ -90,6 +93,10 @@ def validation_loss(model, loader_factory, recipe: TrainRecipe, device) -> dict 
         px = torch.cat(errors) * recipe.model.patch
         result["val_refine_px"] = float(px.mean())
         result["val_refine_px_median"] = float(px.median())
+    if polished and sum(e.numel() for e in polished):
+        px = torch.cat(polished) * recipe.model.patch
+        result["val_polish_px"] = float(px.mean())
+        result["val_polish_px_median"] = float(px.median())
     if vis_n:
         result["val_vis_acc"] = vis_hits / vis_n
         if recipe.model.match_certainty:

@@ -230,3 +230,85 @@ def test_rotation_search_makes_the_matches_equivariant_to_quarter_turns_of_the_d
     assert torch.allclose(d.log_scores, c.log_scores, atol=1e-5) and torch.allclose(d.refined_xy, c.refined_xy, atol=1e-5)
     with pytest.raises(ValueError, match="square patch grid"):
         net(torch.zeros(1, 3, 64, 32, dtype=torch.uint8), torch.zeros(1, 3, 64, 32, dtype=torch.uint8))
+
+
+def textured(size: int = 128, seed: int = 0):
+    """A uint8 RGB image with texture at every scale (blurred noise at three scales)."""
+    import cv2
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    img = np.zeros((size, size), np.float64)
+    for sigma, amp in ((1.5, 60.0), (4.0, 80.0), (10.0, 90.0)):
+        img += amp * cv2.GaussianBlur(rng.standard_normal((size, size)), (0, 0), sigma) * sigma
+    img = np.clip(128 + img, 0, 255).astype(np.uint8)
+    return np.repeat(img[..., None], 3, axis=2)
+
+
+def test_lucas_kanade_polish_recovers_a_known_similarity_to_a_fraction_of_a_pixel():
+    """The desired image is the current one under a known similarity (20 deg, zoom 1.1, a
+    sub-pixel shift), so the true landing point of every patch centre is known in closed form;
+    matches started up to 5 px off are brought within a fraction of a pixel, and none is moved
+    beyond the reach."""
+    import cv2
+    import numpy as np
+
+    from cnstrain.model.refine import lucas_kanade_polish
+    from cnstrain.model.rope import patch_positions
+
+    cur = textured()
+    th, s, t = math.radians(20.0), 1.1, np.array([3.3, -2.7])
+    A = s * np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    c = np.array([63.5, 63.5])  # turn about the image centre (OpenCV pixel coordinates)
+    M = np.concatenate([A, (c - A @ c + t)[:, None]], axis=1)
+    des = cv2.warpAffine(cur, M, (128, 128), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    grid = (8, 8)
+    p = patch_positions(*grid).double().numpy() * 16 - 0.5  # current patch centres, OpenCV pixels
+    truth = torch.from_numpy(((p @ M[:, :2].T + M[:, 2]) + 0.5) / 16).float()[None]  # desired patch units
+    inside = ((truth > 0.6) & (truth < 7.4)).all(dim=-1)[0]  # windows wholly inside the image
+    rng = np.random.default_rng(1)
+    start = truth + torch.from_numpy(rng.uniform(-5, 5, truth.shape) / 16).float()
+    to_t = lambda im: torch.from_numpy(im).permute(2, 0, 1)[None]  # noqa: E731
+    got = lucas_kanade_polish(to_t(cur), to_t(des), start, grid)
+    before = ((start - truth).norm(dim=-1) * 16)[0, inside]
+    after = ((got - truth).norm(dim=-1) * 16)[0, inside]
+    assert before.median() > 2.5
+    assert after.median() < 0.3 and after.max() < 1.0, after
+    assert ((got - start).abs() <= 1.0 + 1e-5).all()
+    # A reach of a hundredth of a patch leaves every match within it.
+    tight = lucas_kanade_polish(to_t(cur), to_t(des), start, grid, reach=0.01)
+    assert ((tight - start).abs() <= 0.01 + 1e-5).all()
+    # The same on float images and a batch of two (the second pair: identical images, exact matches stay put).
+    both = lucas_kanade_polish(torch.cat([to_t(cur), to_t(cur)]).float(), torch.cat([to_t(des), to_t(cur)]).float(),
+                               torch.cat([start, patch_positions(*grid)[None]]), grid)
+    assert torch.allclose(both[0], got[0], atol=1e-4)
+    assert (both[1] - patch_positions(*grid)).abs().max() < 0.01
+
+
+def test_the_controller_reads_the_polished_matches_with_refine_lk():
+    """With model.refine_lk the network's polished matches are lucas_kanade_polish of its refined
+    ones (weighted by the visibility it gives them), and its velocity is the controller's on them."""
+    from cnstrain.model.refine import lucas_kanade_polish
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(image_size=64, width=32, depth=1, heads=2, matching_layers=("self", "cross"), fine_width=8,
+                      controller_width=32, controller_depth=1, anchors=2, refine=True, refine_width=8, refine_crop=16,
+                      controller_head="error", refine_lk=True)
+    net = CNSNet(cfg).eval()
+    cur = torch.from_numpy(textured(64, seed=3)).permute(2, 0, 1)[None]
+    des = torch.roll(cur, shifts=(3, -2), dims=(-2, -1))
+    with torch.no_grad():
+        out = net(cur, des)
+        w = torch.sigmoid(out.visibility_logit)
+        assert torch.equal(out.polished_xy, lucas_kanade_polish(cur, des, out.refined_xy, out.grid, w))
+        assert not torch.allclose(out.polished_xy, out.refined_xy)
+        _, direction = net.control(cur, des, out.polished_xy, w)
+        assert torch.allclose(out.direction, direction, atol=1e-6)
+        plain = CNSNet(ModelConfig(**{**cfg.to_dict(), "refine_lk": False}))
+        plain.load_state_dict(net.state_dict())
+        p = plain.eval()(cur, des)
+        assert p.polished_xy is None and torch.equal(p.refined_xy, out.refined_xy)
+    with pytest.raises(ValueError, match="refine_lk needs refine"):
+        ModelConfig(refine_lk=True)
+    with pytest.raises(ValueError, match="refine_lk must be true or false"):
+        ModelConfig(refine=True, refine_lk="yes")
