@@ -10,7 +10,8 @@
 2. The network: forward time at 128, 224 and 512 px (batch 1), the policy's frames per second
    (NeuralPolicy.act: resize, network, denormalisation, gravity centres, hybrid law), and P's
    share of the forward pass (target < 10 % at 224 px).
-3. The sub-patch refiner (model.refine): forward and policy time at 128 px with and without it.
+3. The sub-patch refiner (model.refine) and its Lucas-Kanade polish (model.refine_lk): forward and
+   policy time at 128 px with and without them.
 
     .venv/bin/python benchmarks/bench_model.py            # everything (a few minutes on 2 cores)
     .venv/bin/python benchmarks/bench_model.py --quick    # fewer repeats, smoke test
@@ -164,8 +165,9 @@ def bench_network(device, repeats, amp):
 
 
 def bench_refine(device, repeats):
-    """The sub-patch refiner's cost (model.refine, 40 px crops): forward and act at 128 px,
-    batch 1, with and without it, timed side by side."""
+    """The sub-patch refiner's cost (model.refine, 40 px crops) and its Lucas-Kanade polish
+    (model.refine_lk): forward and act at 128 px, batch 1, without and with them, timed side by
+    side."""
     from cnsdata.control.policy import Observation
     from cnsdata.geometry import Intrinsics
     from cnstrain.policy import NeuralPolicy
@@ -174,9 +176,9 @@ def bench_refine(device, repeats):
     print("| model | parameters | forward ms | policy act ms | policy FPS |")
     print("|---|---|---|---|---|")
     size, base = 128, None
-    for refine in (False, True):
+    for refine, lk in ((False, False), (True, False), (True, True)):
         torch.manual_seed(0)
-        model = CNSNet(ModelConfig(image_size=size, refine=refine)).to(device).eval()
+        model = CNSNet(ModelConfig(image_size=size, refine=refine, refine_lk=lk)).to(device).eval()
         cur, des = random_images(1, size, device, seed=size)
         rng = np.random.default_rng(0)
         obs = Observation(rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
@@ -190,7 +192,8 @@ def bench_refine(device, repeats):
         t = median_times({"forward": forward, "act": lambda: policy.act(obs)}, device, repeats, min_time=3.0)
         params = sum(p.numel() for p in model.parameters())
         base = base or t["forward"]
-        print(f"| {'refine' if refine else 'no refiner'} | {params / 1e6:.2f} M | {1e3 * t['forward']:.1f} "
+        name = "refine + refine_lk" if lk else "refine" if refine else "no refiner"
+        print(f"| {name} | {params / 1e6:.2f} M | {1e3 * t['forward']:.1f} "
               f"({t['forward'] / base:.2f}x) | {1e3 * t['act']:.1f} | {1 / t['act']:.1f} |", flush=True)
 
 
