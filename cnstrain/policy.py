@@ -34,6 +34,7 @@ from cnsdata.control.policy import Observation
 from cnsdata.errors import UserError
 
 from .model import CNSNet, load_model
+from .model.matching import true_score_matrix
 from .model.rope import patch_positions
 
 
@@ -164,10 +165,9 @@ class NeuralPolicy:
         K_can = Intrinsics.canonical(self.size)
         v_real = denormalize_velocity(v_norm, obs.K, obs.d_star, K_canonical=K_can, focal_aware=self.focal_aware)
 
-        S = out.scores[0].double().cpu().numpy()
         conf = out.confidence[0].double().cpu().numpy()
         xy = patch_positions(*out.grid).double().numpy()  # [N, 2] patch centres, patch units
-        xg_c, xg_d = gravity_centres(S, conf, xy, xy)
+        xg_c, xg_d = gravity_centres(self._matching_rows(out), conf, xy, xy)
         n16 = out.grid[0] * out.grid[1]
         hybrid = self.hybrid and use_hybrid(xg_c, xg_d, n16)
         if hybrid:
@@ -180,6 +180,19 @@ class NeuralPolicy:
             v = np.zeros(6)
         self.last = StepInfo(v_norm, v_real, xg_c, xg_d, hybrid, v)
         return v
+
+    @staticmethod
+    def _matching_rows(out) -> np.ndarray:
+        """The score matrix of the matches the controller read, rows summing to 1 (what the
+        gravity centres need): S itself, or with refined matches their bilinear spread without
+        the visibility weights (out.scores holds it times the weights, which would pull the
+        desired centre towards the origin by up to a quarter: a spurious switch to the hybrid
+        law)."""
+        matched = out.polished_xy if out.polished_xy is not None else out.refined_xy
+        if matched is None:
+            return out.scores[0].double().cpu().numpy()
+        S, _ = true_score_matrix(matched[:1].float(), out.grid)
+        return S[0].double().cpu().numpy()
 
     def patch_to_normalized(self, xy_patches: np.ndarray, K_real: Intrinsics) -> np.ndarray:
         """Patch-unit points [N, 2] at the network's resolution -> normalised coordinates [N, 2]

@@ -170,3 +170,25 @@ def test_teacher_forcing_mixes_the_true_matches_into_s():
     torch.testing.assert_close(half.scores[0], 0.5 * S_true[0] + 0.5 * learned.scores[0])
     torch.testing.assert_close(full.log_scores, learned.log_scores)  # the matching loss trains the learned S
     assert not torch.allclose(full.log_norm, learned.log_norm)
+
+
+def test_gravity_centres_of_a_refined_policy_are_those_of_its_matches_whatever_their_weights():
+    """With refined matches the desired gravity centre is the confidence-weighted mean of the
+    matches the controller read, not of S times the visibility weights (rows that do not sum to
+    1 would pull it towards the origin and switch the hybrid law on at the goal)."""
+    torch.manual_seed(0)
+    model = CNSNet(ModelConfig(**TINY, refine=True, refine_width=8, refine_crop=16, controller_head="error")).eval()
+    torch.nn.init.constant_(model.visibility.bias, -4.0)  # weights about 0.02
+    obs = observation(seed=5)
+    pol = NeuralPolicy(model)
+    pol.act(obs)
+    t = lambda im: torch.from_numpy(cv2.resize(im, (64, 64), interpolation=cv2.INTER_AREA)).permute(2, 0, 1)[None]  # noqa: E731
+    with torch.no_grad():
+        out = model(t(obs.current_rgb), t(obs.desired_rgb))
+    conf = out.confidence[0].double().numpy()
+    w = conf / conf.sum()
+    # the bilinear spread keeps a point between the outer patch centres; beyond them it clamps
+    matched = out.refined_xy[0].double().numpy().clip(0.5, 3.5)
+    np.testing.assert_allclose(pol.last.xg_des, w @ matched, atol=1e-5)
+    assert float(torch.sigmoid(out.visibility_logit).max()) < 0.05
+    assert np.linalg.norm(pol.last.xg_des) > 1.0  # what the weighted rows gave: about 0.02 x the centre
