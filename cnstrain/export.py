@@ -102,6 +102,23 @@ def with_model_settings(model, settings: list[str], where: Path):
     return new.to(next(model.parameters()).dtype).eval()
 
 
+def closed_loop_entries(results: list[str]) -> list[dict]:
+    """The card's ``closed_loop`` rows from ``cnstrain eval`` output directories: set, label,
+    successes of episodes, TE and RE over the successes. A directory without results.json is a
+    UserError naming it."""
+    closed = []
+    for d in results:
+        p = Path(d) / "results.json"
+        if not p.is_file():
+            raise UserError("no results.json here (not a cnstrain eval output directory)", d)
+        res = json.loads(p.read_text())
+        s = res["summary"]
+        closed.append({"bench": res["bench"]["name"], "label": res["label"], "successes": s["successes"],
+                       "episodes": s["episodes"], "te_mm_success": s["te_mm"]["success"],
+                       "re_deg_success": s["re_deg"]["success"]})
+    return closed
+
+
 def export_policy(run: str | Path, out: str | Path, results: list[str] = (), half: bool = True, arrive: float = 0.0,
                   kalman: tuple[float, float] | None = None, model_settings: list[str] = ()) -> Path:
     """Write the run's latest weights (fp16 unless ``half`` is False), its recipe and a card.
@@ -133,16 +150,7 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
     save_model(model, out / "model.safetensors")
     rows = read_metrics(run)
     val = [r for r in rows if "val_loss" in r]
-    closed = []
-    for d in results:
-        p = Path(d) / "results.json"
-        if not p.is_file():
-            raise UserError("no results.json here (not a cnstrain eval output directory)", d)
-        res = json.loads(p.read_text())
-        s = res["summary"]
-        closed.append({"bench": res["bench"]["name"], "label": res["label"], "successes": s["successes"],
-                       "episodes": s["episodes"], "te_mm_success": s["te_mm"]["success"],
-                       "re_deg_success": s["re_deg"]["success"]})
+    closed = closed_loop_entries(results)
     card = {
         "name": recipe.get("name"),
         "weights": "model.safetensors",
