@@ -167,7 +167,9 @@ class Episode:
     given and the target distance of the success rule."""
 
     def to_dict(self) -> dict:
-        te, re = pose_errors(self.T_world_des, self.T_world_cur)
+        # the initial errors of the poses as the manifest stores them (rounded), so a manifest
+        # read back and written again is the same text
+        te, re = pose_errors(np.array(_rounded(self.T_world_des.tolist())), np.array(_rounded(self.T_world_cur.tolist())))
         return {"index": self.index, "scene": self.spec.to_dict(),
                 "T_world_des": self.T_world_des.tolist(), "T_world_cur": self.T_world_cur.tolist(),
                 "K": self.K.to_dict(), "d_star": self.d_star,
@@ -222,8 +224,28 @@ def build_benchmark(recipe: BenchRecipe, progress: bool = False) -> Benchmark:
     return Benchmark(recipe, eps, source="<built>")
 
 
+MANIFEST_DIGITS = 10
+"""Significant digits of every float a manifest stores. The poses are drawn with numpy's
+transcendental functions, whose last bit differs between CPUs (vectorised paths), and the
+derived figures (d*, initial errors) with it: rounded, a set rebuilds byte for byte on any
+machine (a value rounds differently only when its last bit sits at a rounding boundary,
+about one chance in 10^6 per value), and 10 digits are far below anything the loop resolves
+(sub-nanometre)."""
+
+
+def _rounded(value):
+    if isinstance(value, float):
+        return float(f"{value:.{MANIFEST_DIGITS}g}")
+    if isinstance(value, dict):
+        return {k: _rounded(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_rounded(v) for v in value]
+    return value
+
+
 def manifest_text(bench: Benchmark) -> str:
-    return json.dumps(bench.to_dict(), indent=1, sort_keys=True) + "\n"
+    """The manifest's JSON text: sorted keys, floats to MANIFEST_DIGITS significant digits."""
+    return json.dumps(_rounded(bench.to_dict()), indent=1, sort_keys=True) + "\n"
 
 
 def write_manifest(bench: Benchmark, path: str | Path) -> Path:

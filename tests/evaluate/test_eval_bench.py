@@ -31,7 +31,8 @@ def test_build_is_deterministic_and_round_trips(recipe, tmp_path):
     assert manifest_text(back) == manifest_text(a)
     for ep in back.episodes:
         assert all(o.split == "test" for o in ep.spec.objects)
-        assert ep.d_star == (invert_pose(ep.T_world_des) @ np.append(ep.spec.center, 1.0))[2]
+        # d* as stored (10 significant digits, like every float of a manifest) is the depth of the scene centre
+        assert ep.d_star == pytest.approx((invert_pose(ep.T_world_des) @ np.append(ep.spec.center, 1.0))[2], rel=1e-9)
         assert center_in_view(ep.T_world_des, ep.K, ep.spec.center) and center_in_view(ep.T_world_cur, ep.K, ep.spec.center)
 
 
@@ -94,3 +95,14 @@ def test_sets_rebuild_byte_identically(name):
     recipe = load_bench_recipe(ROOT / "recipes" / "bench" / f"{name}.toml")
     committed = (ROOT / "manifests" / "benchmarks" / f"{name}.json").read_text()
     assert manifest_text(build_benchmark(recipe)) == committed
+
+
+def test_manifest_floats_are_rounded_so_a_last_bit_difference_does_not_show():
+    """Two builds whose floats differ in their last bit (numpy's vectorised sin/cos differ
+    between CPUs) give the same manifest text."""
+    from cnstrain.evaluate.bench import MANIFEST_DIGITS, _rounded
+
+    x = 0.5721832564253186
+    assert _rounded(x) == _rounded(np.nextafter(x, 1.0)) == _rounded(np.nextafter(x, 0.0))
+    assert _rounded({"a": [x, 2, "s", (1.25, True)]}) == {"a": [float(f"{x:.{MANIFEST_DIGITS}g}"), 2, "s", [1.25, True]]}
+    assert abs(_rounded(x) - x) <= 0.5e-10 * x
