@@ -164,6 +164,19 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
         "stages": _stages(recipe),
         "closed_loop": closed,
     }
+    source_card = run / "card.json"
+    if not rows and source_card.is_file():
+        # an exported policy exported again (other settings): its provenance carries over
+        try:
+            src = json.loads(source_card.read_text())
+        except (OSError, ValueError) as e:
+            raise UserError(f"card.json is not readable JSON ({e})", source_card) from None
+        card.update(derived_from=str(run), step=src.get("step", 0), source_run=src.get("source_run", str(run)),
+                    source_weights=src.get("source_weights", str(weights)))
+        if not model_settings:
+            card["validation"] = src.get("validation")
+        if src.get("model_settings"):
+            model_settings = list(src["model_settings"]) + [m for m in model_settings if m not in src["model_settings"]]
     if arrive:
         card["arrive"] = float(arrive)
     if kalman is not None:
@@ -176,7 +189,8 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
 
 
 def configure_parser(p) -> None:
-    p.add_argument("run", help="training run directory (its latest complete checkpoint is exported)")
+    p.add_argument("run", help="training run directory (its latest complete checkpoint is exported), or an exported "
+                        "policy folder (exported again, e.g. with other --model settings; its card's provenance carries over)")
     p.add_argument("--out", required=True, help="folder to write model.safetensors, recipe.json and card.json to")
     p.add_argument("--results", nargs="*", default=[], metavar="DIR", help="cnstrain eval output folders to summarise")
     p.add_argument("--fp32", action="store_true", help="keep fp32 weights (default: fp16, half the size)")

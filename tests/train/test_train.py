@@ -389,6 +389,19 @@ def test_export_writes_a_loadable_half_size_policy_with_its_card(dataset, tmp_pa
         with pytest.raises(UserError, match=message):
             export_policy(run, tmp_path / "p6", model_settings=[bad])
     assert not (tmp_path / "p6").exists()
+    # An exported policy exported again keeps its provenance; with new settings its validation
+    # (measured as it ran before) is dropped, and the weights stay byte for byte.
+    again = export_policy(out, tmp_path / "p7")
+    c7 = json.loads((again / "card.json").read_text())
+    assert c7["derived_from"] == str(out) and c7["step"] == 2 and c7["source_run"] == str(run)
+    assert c7["validation"] == card["validation"] and c7["data"] == card["data"]
+    assert (again / "model.safetensors").read_bytes() == (out / "model.safetensors").read_bytes()
+    resettled = export_policy(searched, tmp_path / "p8", kalman=(1.0, 1e-3))
+    c8 = json.loads((resettled / "card.json").read_text())
+    assert c8["model_settings"] == ["rotation_search=true"] and c8["kalman"]["q"] == 1.0 and c8["validation"]
+    changed = export_policy(out, tmp_path / "p9", model_settings=["rotation_search=true"])
+    c9 = json.loads((changed / "card.json").read_text())
+    assert c9["validation"] is None and c9["model_settings"] == ["rotation_search=true"] and c9["step"] == 2
     (tmp_path / "p3" / "card.json").write_text("{not json")
     with pytest.raises(UserError, match="card.json"):
         NeuralPolicy.from_checkpoint(with_arrive)
