@@ -86,7 +86,8 @@ def test_success_rule_uses_d_star():
 def test_initial_errors_match_the_manifest(bench):
     for ep in bench.episodes:
         d = ep.to_dict()
-        assert (d["initial_te_m"], d["initial_re_deg"]) == pose_errors(ep.T_world_des, ep.T_world_cur)
+        # the manifest's errors are those of its poses as stored (10 significant digits)
+        assert (d["initial_te_m"], d["initial_re_deg"]) == pytest.approx(pose_errors(ep.T_world_des, ep.T_world_cur), rel=1e-9)
 
 
 def test_hybrid_law_keeps_the_scene_in_view_where_pbvs_loses_it():
