@@ -91,7 +91,10 @@ def test_killing_the_collector_loses_at_most_its_unfinished_shard(trained):
     assert all(after.shard(n).sha256 == sha for n, sha in before.items())  # nothing lost or changed
     result = validate(dg, workers=1)
     assert result["ok"], result["problems"]
-    assert all(w["shard"].endswith(".partial") for w in result["warnings"]), result["warnings"]
+    # what the kill may leave: the shard it interrupted (.partial), or one finished and renamed
+    # whose listing in dataset.json the kill pre-empted (a warning, never a problem)
+    assert all(w["shard"].endswith(".partial") or "not listed in dataset.json" in w["message"]
+               for w in result["warnings"]), result["warnings"]
 
 
 def test_an_episode_ends_before_a_blank_current_image(trained, tmp_path, monkeypatch):
