@@ -57,10 +57,10 @@ def test_ctrl_c_with_workers_is_one_line_and_exit_130(tmp_path):
     out = tmp_path / "d"
     proc = subprocess.Popen(
         [sys.executable, "-m", "cnsdata", "generate", str(TINY), "--out", str(out), "--workers", "2", "--no-progress",
-         "--set", "output.num_shards=1024", "--set", "output.samples_per_shard=4", "--set", "output.samples_per_scene=2"],
+         "--set", "output.num_shards=256", "--set", "output.samples_per_shard=4", "--set", "output.samples_per_scene=2"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    # (1024 shards: far more than a fast machine builds before the interrupts arrive; the run
-    # is interrupted long before it would end)
+    # (256 shards: more than a fast machine builds before the interrupts arrive, 64 were not;
+    # few enough that the workers, which ignore SIGINT, end theirs within the minute)
     try:
         def one_shard_done() -> bool:
             try:
