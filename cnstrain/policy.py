@@ -188,7 +188,7 @@ class NeuralPolicy:
         the visibility weights (out.scores holds it times the weights, which would pull the
         desired centre towards the origin by up to a quarter: a spurious switch to the hybrid
         law)."""
-        matched = out.polished_xy if out.polished_xy is not None else out.refined_xy
+        matched = out.read_xy
         if matched is None:
             return out.scores[0].double().cpu().numpy()
         S, _ = true_score_matrix(matched[:1].float(), out.grid)

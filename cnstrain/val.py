@@ -177,7 +177,7 @@ def match_oracle_table(model, recipe) -> dict:
         out = model(cur, des, truth)
         seen = torch.isfinite(truth).all(dim=-1)
         reach = in_window(out, truth)
-        own = out.polished_xy if out.polished_xy is not None else out.refined_xy  # what the controller reads
+        own = out.read_xy  # what the controller reads
         err = (own - torch.nan_to_num(truth)).norm(dim=-1) * patch
         tail = reach & (err > MATCH_TAIL_PX)
         miss = seen & ~reach

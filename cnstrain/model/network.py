@@ -49,6 +49,12 @@ class ServoOutput(NamedTuple):
     """[B, N_c, 2] the refined matches polished by Lucas-Kanade tracking (``model.refine_lk``),
     desired patch units, no gradient: what the controller reads then."""
 
+    @property
+    def read_xy(self) -> torch.Tensor | None:
+        """The matches a refined-match controller read: the polished ones with
+        ``model.refine_lk``, else the refined ones (None without a refiner)."""
+        return self.polished_xy if self.polished_xy is not None else self.refined_xy
+
     def velocity(self) -> torch.Tensor:
         """[B, 6] normalised velocity sigma(l) dir / |dir|."""
         return velocity(self.log_norm, self.direction)
