@@ -117,6 +117,15 @@ class ModelConfig:
     offset (its prediction correlates 0.43 with the truth on the near val pairs), the tracker
     finds the pixels' own alignment (docs/results.md)."""
 
+    refine_plane: bool = optional_key(False)
+    """With ``refine_lk``: polish against the ground plane's motion instead (cnstrain.model.refine.
+    plane_polish): per pair a homography fitted to the refined matches (weighted towards the
+    distinctive patches) is refined by ECC image alignment, and each current patch centre is
+    tracked from its place on the plane, so that a match a texture period off, or one on flat
+    texture, takes the plane's motion; pairs that do not align (ECC coefficient below 0.6) keep
+    ``refine_lk``'s polish. On the near val pairs the matches' share more than 6 px off falls
+    from 0.32 to 0.17 (docs/results.md)."""
+
     rotation_search: bool = optional_key(False)
     """Match the current image against the desired one turned by 0, 90, 180 and 270 degrees
     (exact pixel rotations) and keep, per pair, the turn with the highest mean dual-softmax
@@ -184,6 +193,10 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.refine_lk must be true or false, got {self.refine_lk!r}")
         if self.refine_lk and not self.refine:
             raise ValueError("ModelConfig.refine_lk needs refine = true (it polishes the refined matches)")
+        if not isinstance(self.refine_plane, bool):
+            raise ValueError(f"ModelConfig.refine_plane must be true or false, got {self.refine_plane!r}")
+        if self.refine_plane and not self.refine_lk:
+            raise ValueError("ModelConfig.refine_plane needs refine_lk = true (its polish is the fallback)")
         if not isinstance(self.rotation_search, bool):
             raise ValueError(f"ModelConfig.rotation_search must be true or false, got {self.rotation_search!r}")
         if self.rotation_search and self.matches_from == "truth":

@@ -18,7 +18,7 @@ from .config import ModelConfig
 from .controller import Controller, displacements
 from .fine import FineCNN, Fusion
 from .matching import MatchingTransformer, score_matrix, true_score_matrix
-from .refine import FineMatcher, local_expectation, lucas_kanade_polish
+from .refine import FineMatcher, local_expectation, lucas_kanade_polish, plane_polish
 from .pretrained import PretrainedBackbone, TimmViTB16, load_timm_vit_b16
 from .representation import representation_channels, representation_M, representation_P, representation_S
 from .rope import patch_positions
@@ -46,7 +46,8 @@ class ServoOutput(NamedTuple):
     """[B, N_c] logit that the refined match of patch i is within the refiner's reach of the
     truth (``model.match_certainty``)."""
     polished_xy: torch.Tensor | None = None
-    """[B, N_c, 2] the refined matches polished by Lucas-Kanade tracking (``model.refine_lk``),
+    """[B, N_c, 2] the refined matches polished by Lucas-Kanade tracking (``model.refine_lk``;
+    against the ground plane's motion with ``model.refine_plane``),
     desired patch units, no gradient: what the controller reads then."""
 
     @property
@@ -165,7 +166,9 @@ class CNSNet(nn.Module):
                     cert_logit = self.certainty(hidden).squeeze(-1).float()  # [B, N]
                 ctrl_xy = refined.detach()
                 ctrl_w = torch.sigmoid((vis_logit if cert_logit is None else cert_logit).detach())
-                if self.config.refine_lk:
+                if self.config.refine_plane:
+                    polished = ctrl_xy = plane_polish(current, desired, ctrl_xy, grid, ctrl_w, confidence)[0]
+                elif self.config.refine_lk:
                     polished = ctrl_xy = lucas_kanade_polish(current, desired, ctrl_xy, grid, ctrl_w)
                 S_ctrl = true_score_matrix(ctrl_xy, grid)[0] * ctrl_w.unsqueeze(-1)
                 if teacher > 0.0:

@@ -127,6 +127,14 @@ def fit_similarity(src: torch.Tensor, dst: torch.Tensor, weights: torch.Tensor |
     return A, torch.where(ok[:, None], t, torch.zeros_like(t))
 
 
+def _gray(img: torch.Tensor):
+    """An RGB image [3, H, W] (0-255, uint8 or float) as OpenCV's uint8 grey [H, W]."""
+    import cv2
+    import numpy as np
+
+    return cv2.cvtColor(np.ascontiguousarray(img.permute(1, 2, 0).cpu().numpy().clip(0, 255).astype(np.uint8)), cv2.COLOR_RGB2GRAY)
+
+
 LK_WINDOW = 15
 """``lucas_kanade_polish``: side in pixels of the Lucas-Kanade window (at the network's
 resolution). Chosen on the near val pairs (docs/results.md): 11, 15 and 21 px windows give
@@ -159,7 +167,6 @@ def lucas_kanade_polish(current: torch.Tensor, desired: torch.Tensor, xy: torch.
                           xy.float() * torch.tensor(scale, device=xy.device, dtype=torch.float32),
                           weights, scale=float(scale.mean()), return_translation=True)
     A, t = A.double().cpu().numpy(), t.double().cpu().numpy()
-    gray = lambda img: cv2.cvtColor(np.ascontiguousarray(img.permute(1, 2, 0).cpu().numpy().clip(0, 255).astype(np.uint8)), cv2.COLOR_RGB2GRAY)  # noqa: E731
     p_cur = (src[0].double().cpu().numpy() * scale - 0.5).astype(np.float32).reshape(-1, 1, 2)  # OpenCV: pixel centres at integers
     q = xy.double().cpu().numpy() * scale  # [B, N, 2] desired pixels, centres at +0.5
     out = q.copy()
@@ -170,16 +177,164 @@ def lucas_kanade_polish(current: torch.Tensor, desired: torch.Tensor, xy: torch.
             continue
         # the desired image in the current one's frame: D'(x) = D(A x + t), in OpenCV's pixel convention
         M = np.concatenate([Ab, (tb + Ab @ np.full(2, 0.5) - 0.5)[:, None]], axis=1)
-        des_w = cv2.warpAffine(gray(desired[b]), M, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        des_w = cv2.warpAffine(_gray(desired[b]), M, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                borderMode=cv2.BORDER_REPLICATE)
         start = (np.linalg.solve(Ab, (q[b] - tb).T).T - 0.5).astype(np.float32).reshape(-1, 1, 2)
-        tracked, status, _err = cv2.calcOpticalFlowPyrLK(gray(current[b]), des_w, p_cur, start.copy(), winSize=(LK_WINDOW, LK_WINDOW),
+        tracked, status, _err = cv2.calcOpticalFlowPyrLK(_gray(current[b]), des_w, p_cur, start.copy(), winSize=(LK_WINDOW, LK_WINDOW),
                                                          maxLevel=LK_LEVELS, criteria=criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         back = (tracked.reshape(-1, 2).astype(np.float64) + 0.5) @ Ab.T + tb
         ok = status.reshape(-1).astype(bool) & np.isfinite(back).all(axis=1)
         ok &= (np.abs(back - q[b]) <= reach * scale).all(axis=1)
         out[b, ok] = back[ok]
     return torch.from_numpy(out / scale).to(xy.device, torch.float32)
+
+
+PLANE_LEVELS = 2
+"""``plane_polish``: pyramid levels above the image on which ECC aligns the pair before the
+image itself (coarse to fine: 32, 64 and 128 px at the network's 128). Chosen on a tuning set
+of near pairs drawn apart from the training and validation data (docs/results.md)."""
+PLANE_MIN_CC = 0.6
+"""``plane_polish``: a pair whose aligned images correlate less than this (ECC's enhanced
+correlation coefficient, in [-1, 1]) is polished by :func:`lucas_kanade_polish` instead. On
+the tuning pairs the coefficient flags the pairs whose alignment failed (it correlates -0.8
+with the share of matches more than 6 px off); 0.6 gave the lowest direction term of 0.4-0.8."""
+PLANE_ITERATIONS = 50
+"""``plane_polish``: ECC iterations per pyramid level."""
+
+
+def fit_homography(src, dst, weights, scales: tuple[float, ...] = (16.0, 8.0, 4.0)):
+    """The homography H [3, 3] (numpy, H[2, 2] = 1) with dst ~ H src for point sets [N, 2]
+    (numpy), by the weighted direct linear transform on Hartley-normalised points, reweighted
+    once per entry of ``scales`` by Cauchy weights of the transfer error (in the points' units),
+    so that outlying matches lose their say. None when the weights leave fewer than four points
+    or the fit is degenerate."""
+    import numpy as np
+
+    src, dst = np.asarray(src, np.float64), np.asarray(dst, np.float64)
+    w0 = np.where(np.isfinite(dst).all(axis=1), np.nan_to_num(np.asarray(weights, np.float64)), 0.0)
+    dst = np.nan_to_num(dst)
+    if (w0 > 1e-9).sum() < 4:
+        return None
+
+    def normaliser(pts, w):
+        c = (w[:, None] * pts).sum(0) / w.sum()
+        d = (w * np.linalg.norm(pts - c, axis=1)).sum() / w.sum()
+        k = np.sqrt(2.0) / max(d, 1e-12)
+        return np.array([[k, 0.0, -k * c[0]], [0.0, k, -k * c[1]], [0.0, 0.0, 1.0]])
+
+    def dlt(w):
+        T1, T2 = normaliser(src, w), normaliser(dst, w)
+        x, y = (src @ T1[:2, :2].T + T1[:2, 2]).T
+        u, v = (dst @ T2[:2, :2].T + T2[:2, 2]).T
+        z, one = np.zeros_like(x), np.ones_like(x)
+        rows = np.concatenate([np.stack([-x, -y, -one, z, z, z, u * x, u * y, u], 1),
+                               np.stack([z, z, z, -x, -y, -one, v * x, v * y, v], 1)]) * np.sqrt(np.tile(w, 2))[:, None]
+        H = np.linalg.inv(T2) @ np.linalg.svd(rows)[2][-1].reshape(3, 3) @ T1
+        return H / H[2, 2] if abs(H[2, 2]) > 1e-12 else None
+
+    H = dlt(w0)
+    for s in scales:
+        if H is None:
+            return None
+        r = np.linalg.norm(apply_homography(H, src) - dst, axis=1)
+        H = dlt(w0 / (1.0 + (r / s) ** 2))
+    if H is None or not np.isfinite(H).all() or abs(np.linalg.det(H)) < 1e-9:
+        return None
+    return H
+
+
+def apply_homography(H, pts):
+    """Points [N, 2] (numpy) mapped by the homography H [3, 3]."""
+    import numpy as np
+
+    q = pts @ H[:, :2].T + H[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return q[:, :2] / q[:, 2:3]
+
+
+def ecc_homography(current, desired, H0, levels: int = PLANE_LEVELS, iterations: int = PLANE_ITERATIONS):
+    """OpenCV's ECC image alignment (enhanced correlation coefficient) of two grey images
+    [H, W] (uint8): the homography H [3, 3] (OpenCV pixel coordinates, desired = H current)
+    that maximises the correlation of ``current`` with ``desired`` warped back by it, refined
+    from ``H0`` coarse to fine over ``levels`` Gaussian pyramid levels. -> (H, coefficient);
+    the coefficient is -1 (and H is H0) where ECC fails to converge."""
+    import cv2
+    import numpy as np
+
+    H, cc = np.asarray(H0, np.float64), -1.0
+    pyramid = [(current.astype(np.float32), desired.astype(np.float32))]
+    for _ in range(levels):
+        pyramid.append((cv2.pyrDown(pyramid[-1][0]), cv2.pyrDown(pyramid[-1][1])))
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iterations, 1e-5)
+    for level in range(levels, -1, -1):
+        T = np.diag([0.5 ** level, 0.5 ** level, 1.0])  # pyrDown: full-resolution pixel x sits at x / 2
+        try:
+            cc, Hl = cv2.findTransformECC(pyramid[level][0], pyramid[level][1], (T @ H @ np.linalg.inv(T)).astype(np.float32),
+                                          cv2.MOTION_HOMOGRAPHY, criteria, None, 5 if level == 0 else 3)
+        except cv2.error:
+            return np.asarray(H0, np.float64), -1.0
+        H = np.linalg.inv(T) @ Hl.astype(np.float64) @ T
+        H = H / H[2, 2]
+    return H, float(cc)
+
+
+@torch.no_grad()
+def plane_polish(current: torch.Tensor, desired: torch.Tensor, xy: torch.Tensor, grid: tuple[int, int],
+                 weights: torch.Tensor | None = None, confidence: torch.Tensor | None = None,
+                 reach: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """The matches ``xy`` [B, N, 2] (desired patch units) replaced by the ground plane's motion
+    plus tracked parallax: per pair a homography is fitted to the matches (:func:`fit_homography`,
+    weighted by ``weights`` times the dual-softmax ``confidence`` squared, so that the distinctive
+    patches lead and the repetitive texture, where a match can be a period off, follows), ECC
+    aligns the two images with it as the start (:func:`ecc_homography`), and each current patch
+    centre is tracked by pyramidal Lucas-Kanade from its place on the plane into the desired image
+    warped by it (a patch off the plane, on an object, moves by its parallax; at most ``reach``
+    patches), then mapped by the homography. Where the images align worse than PLANE_MIN_CC, or
+    no fit exists, the pair gets :func:`lucas_kanade_polish` instead. ``current``, ``desired``: RGB
+    [B, 3, H, W], 0-255. No gradient. -> (matches [B, N, 2] on ``xy``'s device, the alignment's
+    coefficient [B], -1 where it failed)."""
+    import cv2
+    import numpy as np
+
+    B, N, _ = xy.shape
+    H_img, W = current.shape[-2:]
+    if grid[0] * grid[1] != N:
+        raise ValueError(f"{N} matches for a {grid[0]} x {grid[1]} patch grid")
+    scale = np.array([W / grid[1], H_img / grid[0]])
+    p = patch_positions(*grid).double().numpy() * scale - 0.5  # current patch centres, OpenCV pixels
+    q = xy.double().cpu().numpy() * scale - 0.5
+    w = np.ones((B, N)) if weights is None else weights.detach().double().cpu().numpy()
+    if confidence is not None:
+        w = w * np.clip(confidence.detach().double().cpu().numpy(), 1e-6, None) ** 2
+    out, coefficient = q.copy(), np.full(B, -1.0)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
+    for b in range(B):
+        H0 = fit_homography(p, q[b], w[b])
+        if H0 is None:
+            continue
+        cur, des = _gray(current[b]), _gray(desired[b])
+        H, coefficient[b] = ecc_homography(cur, des, H0)
+        if coefficient[b] < PLANE_MIN_CC:
+            continue
+        aligned = cv2.warpPerspective(des, H, (W, H_img), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                      borderMode=cv2.BORDER_REPLICATE)
+        start = p.astype(np.float32).reshape(-1, 1, 2)
+        tracked, status, _err = cv2.calcOpticalFlowPyrLK(cur, aligned, start, start.copy(), winSize=(LK_WINDOW, LK_WINDOW),
+                                                         maxLevel=LK_LEVELS, criteria=criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        tracked = tracked.reshape(-1, 2).astype(np.float64)
+        ok = status.reshape(-1).astype(bool) & np.isfinite(tracked).all(axis=1) & (np.abs(tracked - p) <= reach * scale).all(axis=1)
+        moved = apply_homography(H, np.where(ok[:, None], tracked, p))
+        if not np.isfinite(moved).all():
+            coefficient[b] = -1.0
+            continue
+        out[b] = moved
+    result = torch.from_numpy((out + 0.5) / scale).to(xy.device, torch.float32)
+    failed = torch.from_numpy(coefficient < PLANE_MIN_CC)
+    if failed.any():
+        idx = failed.nonzero().squeeze(1).to(xy.device)
+        result[idx] = lucas_kanade_polish(current[idx.cpu()], desired[idx.cpu()], xy[idx], grid,
+                                          None if weights is None else weights[idx], reach)
+    return result, torch.from_numpy(coefficient).to(xy.device, torch.float32)
 
 
 def argmax_centres(S: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:

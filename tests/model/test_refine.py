@@ -312,3 +312,122 @@ def test_the_controller_reads_the_polished_matches_with_refine_lk():
         ModelConfig(refine_lk=True)
     with pytest.raises(ValueError, match="refine_lk must be true or false"):
         ModelConfig(refine=True, refine_lk="yes")
+
+
+def a_perspective_homography():
+    """A homography with zoom, turn, shift and a perspective tilt, in OpenCV pixel coordinates
+    of a 128 px image (about what a few degrees of out-of-plane camera rotation give)."""
+    import numpy as np
+
+    th = math.radians(12.0)
+    c = np.array([63.5, 63.5])
+    A = 1.08 * np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    H = np.eye(3)
+    H[:2, :2], H[:2, 2] = A, c - A @ c + np.array([2.6, -1.9])
+    P = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [6e-4, -4e-4, 1.0]])
+    T = np.array([[1.0, 0.0, -c[0]], [0.0, 1.0, -c[1]], [0.0, 0.0, 1.0]])
+    H = H @ np.linalg.inv(T) @ P @ T  # the tilt about the image centre
+    return H / H[2, 2]
+
+
+def test_fit_homography_recovers_a_known_homography_despite_outliers():
+    """Exact correspondences of a known homography: recovered to 1e-6 px with the outliers'
+    weights at zero, to a fraction of a pixel on the inliers with outliers weighted like them,
+    and no fit from fewer than four weighted points."""
+    import numpy as np
+
+    from cnstrain.model.refine import apply_homography, fit_homography
+
+    H = a_perspective_homography()
+    rng = np.random.default_rng(0)
+    src = rng.uniform(0, 127, (64, 2))
+    dst = apply_homography(H, src)
+    bad = np.zeros(64, bool)
+    bad[rng.choice(64, 10, replace=False)] = True
+    noisy = dst.copy()
+    noisy[bad] += rng.choice([-1.0, 1.0], (10, 2)) * rng.uniform(15, 30, (10, 2))
+    exact = fit_homography(src, noisy, (~bad).astype(float))
+    assert np.abs(apply_homography(exact, src) - dst).max() < 1e-6
+    robust = fit_homography(src, noisy, np.ones(64))
+    assert np.linalg.norm(apply_homography(robust, src[~bad]) - dst[~bad], axis=1).max() < 0.5
+    plain = fit_homography(src, noisy, np.ones(64), scales=())  # no reweighting: the outliers pull it
+    assert np.linalg.norm(apply_homography(plain, src[~bad]) - dst[~bad], axis=1).max() > 1.0
+    assert fit_homography(src, dst, (np.arange(64) < 3).astype(float)) is None
+
+
+def test_plane_polish_recovers_a_plane_homography_from_matches_a_period_off():
+    """The desired image is the current one under a known perspective homography (a textured
+    plane seen from a second pose), so every patch centre's landing point is known in closed
+    form. Matches started 5 px off, and a quarter of them 20 px off with low confidence (a
+    repetitive texture's wrong period), are all brought within a fraction of a pixel, and the
+    alignment's coefficient says the pair aligned."""
+    import cv2
+    import numpy as np
+
+    from cnstrain.model.refine import PLANE_MIN_CC, apply_homography, plane_polish
+    from cnstrain.model.rope import patch_positions
+
+    cur = textured(seed=4)
+    H = a_perspective_homography()
+    # desired(H x) = current(x): the desired image is the current one pushed forward by H
+    des = cv2.warpPerspective(cur, H, (128, 128), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    grid = (8, 8)
+    p = patch_positions(*grid).double().numpy() * 16 - 0.5
+    truth = torch.from_numpy((apply_homography(H, p) + 0.5) / 16).float()[None]
+    rng = np.random.default_rng(2)
+    start = truth + torch.from_numpy(rng.uniform(-5, 5, truth.shape) / 16).float()
+    off = torch.from_numpy(rng.random(64) < 0.25)
+    start[0, off] += torch.tensor([20.0, 0.0]) / 16
+    confidence = torch.where(off, 0.1, 0.9)[None]
+    inside = ((truth > 0.6) & (truth < 7.4)).all(dim=-1)[0]
+    to_t = lambda im: torch.from_numpy(im).permute(2, 0, 1)[None]  # noqa: E731
+    got, cc = plane_polish(to_t(cur), to_t(des), start, grid, torch.ones(1, 64), confidence)
+    assert float(cc[0]) > max(PLANE_MIN_CC, 0.9)
+    err = ((got - truth).norm(dim=-1) * 16)[0]
+    assert err[inside].median() < 0.3 and err[inside].max() < 1.0, err
+    assert ((start - truth).norm(dim=-1) * 16)[0, off & inside].min() > 14.0
+
+
+def test_plane_polish_falls_back_to_the_similarity_polish_where_the_images_do_not_align():
+    """Two unrelated images do not align (coefficient below PLANE_MIN_CC): the pair gets exactly
+    lucas_kanade_polish's matches, while an aligning pair in the same batch does not."""
+    from cnstrain.model.refine import PLANE_MIN_CC, lucas_kanade_polish, plane_polish
+    from cnstrain.model.rope import patch_positions
+
+    to_t = lambda im: torch.from_numpy(im).permute(2, 0, 1)[None]  # noqa: E731
+    cur = torch.cat([to_t(textured(seed=5)), to_t(textured(seed=5))])
+    des = torch.cat([to_t(textured(seed=6)), torch.roll(to_t(textured(seed=5)), shifts=(2, -3), dims=(-2, -1))])
+    grid = (8, 8)
+    xy = patch_positions(*grid)[None].repeat(2, 1, 1) + 0.1
+    w = torch.full((2, 64), 0.8)
+    got, cc = plane_polish(cur, des, xy, grid, w, torch.full((2, 64), 0.5))
+    assert float(cc[0]) < PLANE_MIN_CC < float(cc[1])
+    assert torch.equal(got[0], lucas_kanade_polish(cur[:1], des[:1], xy[:1], grid, w[:1])[0])
+    shifted = patch_positions(*grid) + torch.tensor([-3.0, 2.0]) / 16
+    inner = ((shifted > 1.0) & (shifted < 7.0)).all(dim=-1)
+    assert ((got[1] - shifted).norm(dim=-1)[inner] * 16).max() < 0.3
+
+
+def test_the_controller_reads_the_plane_polished_matches_with_refine_plane():
+    """With model.refine_plane the network's polished matches are plane_polish of its refined
+    ones (weighted by visibility and confidence), and its velocity is the controller's on them;
+    the key needs refine_lk."""
+    from cnstrain.model.refine import plane_polish
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(image_size=64, width=32, depth=1, heads=2, matching_layers=("self", "cross"), fine_width=8,
+                      controller_width=32, controller_depth=1, anchors=2, refine=True, refine_width=8, refine_crop=16,
+                      controller_head="error", refine_lk=True, refine_plane=True)
+    net = CNSNet(cfg).eval()
+    cur = torch.from_numpy(textured(64, seed=3)).permute(2, 0, 1)[None]
+    des = torch.roll(cur, shifts=(3, -2), dims=(-2, -1))
+    with torch.no_grad():
+        out = net(cur, des)
+        w = torch.sigmoid(out.visibility_logit)
+        assert torch.equal(out.polished_xy, plane_polish(cur, des, out.refined_xy, out.grid, w, out.confidence)[0])
+        _, direction = net.control(cur, des, out.polished_xy, w)
+        assert torch.allclose(out.direction, direction, atol=1e-6)
+    with pytest.raises(ValueError, match="refine_plane needs refine_lk"):
+        ModelConfig(refine=True, refine_plane=True)
+    with pytest.raises(ValueError, match="refine_plane must be true or false"):
+        ModelConfig(refine=True, refine_lk=True, refine_plane=1)
