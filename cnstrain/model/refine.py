@@ -229,7 +229,7 @@ def fit_homography(src, dst, weights, scales: tuple[float, ...] = (16.0, 8.0, 4.
         z, one = np.zeros_like(x), np.ones_like(x)
         rows = np.concatenate([np.stack([-x, -y, -one, z, z, z, u * x, u * y, u], 1),
                                np.stack([z, z, z, -x, -y, -one, v * x, v * y, v], 1)]) * np.sqrt(np.tile(w, 2))[:, None]
-        H = np.linalg.inv(T2) @ np.linalg.svd(rows)[2][-1].reshape(3, 3) @ T1
+        H = np.linalg.inv(T2) @ np.linalg.svd(rows, full_matrices=False)[2][-1].reshape(3, 3) @ T1
         return H / H[2, 2] if abs(H[2, 2]) > 1e-12 else None
 
     H = dlt(w0)
@@ -314,6 +314,10 @@ def plane_polish(current: torch.Tensor, desired: torch.Tensor, xy: torch.Tensor,
             continue
         cur, des = _gray(current[b]), _gray(desired[b])
         H, coefficient[b] = ecc_homography(cur, des, H0)
+        if coefficient[b] < PLANE_MIN_CC:  # the coarse levels can lose a fine texture: the image alone
+            H1, cc1 = ecc_homography(cur, des, H0, levels=0)
+            if cc1 > coefficient[b]:
+                H, coefficient[b] = H1, cc1
         if coefficient[b] < PLANE_MIN_CC:
             continue
         aligned = cv2.warpPerspective(des, H, (W, H_img), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,

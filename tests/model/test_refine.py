@@ -431,3 +431,26 @@ def test_the_controller_reads_the_plane_polished_matches_with_refine_plane():
         ModelConfig(refine=True, refine_plane=True)
     with pytest.raises(ValueError, match="refine_plane must be true or false"):
         ModelConfig(refine=True, refine_lk=True, refine_plane=1)
+
+
+def test_plane_polish_aligns_a_fine_texture_that_the_pyramid_loses():
+    """A texture of one-pixel grain, shifted by a pixel: ECC's coarse pyramid levels see only
+    blur and fail; the image alone aligns, so the pair is still polished on the plane."""
+    import cv2
+    import numpy as np
+
+    from cnstrain.model.refine import PLANE_MIN_CC, ecc_homography, plane_polish
+    from cnstrain.model.rope import patch_positions
+
+    rng = np.random.default_rng(0)
+    grey = np.clip(128 + 100 * cv2.GaussianBlur(rng.standard_normal((128, 128)), (0, 0), 1.0), 0, 255).astype(np.uint8)
+    H = np.array([[1.0, 0.0, 1.0], [0.0, 1.0, -1.0], [0.0, 0.0, 1.0]])
+    moved = cv2.warpPerspective(grey, H, (128, 128), flags=cv2.INTER_CUBIC)
+    assert ecc_homography(grey, moved, np.eye(3))[1] < PLANE_MIN_CC < ecc_homography(grey, moved, np.eye(3), levels=0)[1]
+    to_t = lambda im: torch.from_numpy(np.repeat(im[..., None], 3, axis=2)).permute(2, 0, 1)[None]  # noqa: E731
+    grid = (8, 8)
+    truth = patch_positions(*grid)[None] + torch.tensor([1.0, -1.0]) / 16
+    got, cc = plane_polish(to_t(grey), to_t(moved), patch_positions(*grid)[None], grid)
+    assert float(cc[0]) > 0.9
+    inner = ((truth > 1.0) & (truth < 7.0)).all(dim=-1)
+    assert ((got - truth).norm(dim=-1)[inner] * 16).max() < 0.2
