@@ -10,12 +10,15 @@
 2. The network: forward time at 128, 224 and 512 px (batch 1), the policy's frames per second
    (NeuralPolicy.act: resize, network, denormalisation, gravity centres, hybrid law), and P's
    share of the forward pass (target < 10 % at 224 px).
-3. The sub-patch refiner (model.refine) and its Lucas-Kanade polish (model.refine_lk): forward and
-   policy time at 128 px with and without them.
+3. The sub-patch refiner (model.refine), its Lucas-Kanade polish (model.refine_lk) and the
+   ground-plane polish (model.refine_plane): forward and policy time at 128 px with and without
+   them, on a textured pair related by a known homography (so that ECC aligns it, as on a
+   rendered pair; on random noise it would fail early and fall back).
 
     .venv/bin/python benchmarks/bench_model.py            # everything (a few minutes on 2 cores)
     .venv/bin/python benchmarks/bench_model.py --quick    # fewer repeats, smoke test
     .venv/bin/python benchmarks/bench_model.py --threads 1  # steadier on a shared machine
+    .venv/bin/python benchmarks/bench_model.py --only refine --threads 1  # one section
 """
 
 from __future__ import annotations
@@ -164,10 +167,27 @@ def bench_network(device, repeats, amp):
     print(f"\nDefault ModelConfig: {params / 1e6:.2f} M parameters, K = {ModelConfig().anchors}.")
 
 
+def textured_pair(size: int, seed: int = 0):
+    """Two uint8 RGB images [size, size, 3]: blurred noise at three scales, and the same under a
+    small homography (a few degrees of turn and tilt, a few pixels of shift)."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    img = np.zeros((size, size))
+    for sigma, amp in ((1.5, 60.0), (4.0, 80.0), (10.0, 90.0)):
+        img += amp * sigma * cv2.GaussianBlur(rng.standard_normal((size, size)), (0, 0), sigma)
+    cur = np.repeat(np.clip(128 + img, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+    c, th = (size - 1) / 2, np.radians(6.0)
+    A = 1.05 * np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    H = np.eye(3)
+    H[:2, :2], H[:2, 2], H[2, :2] = A, np.array([c, c]) - A @ np.array([c, c]) + 3.0, (2e-4, -1e-4)
+    return cur, cv2.warpPerspective(cur, H, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
 def bench_refine(device, repeats):
-    """The sub-patch refiner's cost (model.refine, 40 px crops) and its Lucas-Kanade polish
-    (model.refine_lk): forward and act at 128 px, batch 1, without and with them, timed side by
-    side."""
+    """The sub-patch refiner's cost (model.refine, 40 px crops), its Lucas-Kanade polish
+    (model.refine_lk) and the ground-plane polish (model.refine_plane): forward and act at
+    128 px, batch 1, without and with them, timed side by side on one textured pair."""
     from cnsdata.control.policy import Observation
     from cnsdata.geometry import Intrinsics
     from cnstrain.policy import NeuralPolicy
@@ -176,13 +196,13 @@ def bench_refine(device, repeats):
     print("| model | parameters | forward ms | policy act ms | policy FPS |")
     print("|---|---|---|---|---|")
     size, base = 128, None
-    for refine, lk in ((False, False), (True, False), (True, True)):
+    cur_img, des_img = textured_pair(size)
+    cur, des = (torch.from_numpy(im).permute(2, 0, 1)[None].to(device) for im in (cur_img, des_img))
+    obs = Observation(cur_img, des_img, Intrinsics.canonical(size), 1.0)
+    for name, keys in (("no refiner", {}), ("refine", dict(refine=True)), ("refine + refine_lk", dict(refine=True, refine_lk=True)),
+                       ("refine + refine_lk + refine_plane", dict(refine=True, refine_lk=True, refine_plane=True))):
         torch.manual_seed(0)
-        model = CNSNet(ModelConfig(image_size=size, refine=refine, refine_lk=lk)).to(device).eval()
-        cur, des = random_images(1, size, device, seed=size)
-        rng = np.random.default_rng(0)
-        obs = Observation(rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
-                          rng.integers(0, 256, (size, size, 3), dtype=np.uint8), Intrinsics.canonical(size), 1.0)
+        model = CNSNet(ModelConfig(image_size=size, **keys)).to(device).eval()
         policy = NeuralPolicy(model, device=device)
 
         def forward():
@@ -192,7 +212,6 @@ def bench_refine(device, repeats):
         t = median_times({"forward": forward, "act": lambda: policy.act(obs)}, device, repeats, min_time=3.0)
         params = sum(p.numel() for p in model.parameters())
         base = base or t["forward"]
-        name = "refine + refine_lk" if lk else "refine" if refine else "no refiner"
         print(f"| {name} | {params / 1e6:.2f} M | {1e3 * t['forward']:.1f} "
               f"({t['forward'] / base:.2f}x) | {1e3 * t['act']:.1f} | {1 / t['act']:.1f} |", flush=True)
 
@@ -219,6 +238,7 @@ def main(argv=None):
     p.add_argument("--threads", type=int, default=0,
                    help="torch intra-op threads (default: torch's choice). On a shared machine 1 is "
                         "steadier: a busy core stalls every parallel op of a 2-thread run")
+    p.add_argument("--only", choices=("splat", "network", "refine"), help="run one section only")
     p.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.child:
@@ -229,10 +249,13 @@ def main(argv=None):
     device = torch.device(a.device)
     repeats = 3 if a.quick else 10
     print(f"# bench_model: {machine(device)}")
-    bench_splat(device, a.batch, repeats)
-    bench_network(device, repeats, amp=False)
-    bench_refine(device, repeats)
-    if a.amp:
+    if a.only in (None, "splat"):
+        bench_splat(device, a.batch, repeats)
+    if a.only in (None, "network"):
+        bench_network(device, repeats, amp=False)
+    if a.only in (None, "refine"):
+        bench_refine(device, repeats)
+    if a.amp and a.only in (None, "network"):
         bench_network(device, repeats, amp=True)
 
 

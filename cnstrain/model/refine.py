@@ -195,11 +195,16 @@ image itself (coarse to fine: 32, 64 and 128 px at the network's 128). Chosen on
 of near pairs drawn apart from the training and validation data (docs/results.md)."""
 PLANE_MIN_CC = 0.6
 """``plane_polish``: a pair whose aligned images correlate less than this (ECC's enhanced
-correlation coefficient, in [-1, 1]) is polished by :func:`lucas_kanade_polish` instead. On
-the tuning pairs the coefficient flags the pairs whose alignment failed (it correlates -0.8
-with the share of matches more than 6 px off); 0.6 gave the lowest direction term of 0.4-0.8."""
+correlation coefficient, in [-1, 1]) is polished by :func:`lucas_kanade_polish` instead. The
+coefficient flags the pairs whose alignment failed (on the near val pairs it correlates -0.8
+with the share of matches more than 6 px off); on the tuning pairs 0.6 gave the lowest
+direction term of 0.4-0.8."""
 PLANE_ITERATIONS = 50
 """``plane_polish``: ECC iterations per pyramid level."""
+PLANE_MARGIN = 0.5
+"""``plane_polish``: a patch whose match on the plane lands farther than this many patches
+outside the desired image keeps the similarity polish: it is not seen there, and beyond the
+plane's horizon (large relative tilts) the homography sends it arbitrarily far."""
 
 
 def fit_homography(src, dst, weights, scales: tuple[float, ...] = (16.0, 8.0, 4.0)):
@@ -290,7 +295,8 @@ def plane_polish(current: torch.Tensor, desired: torch.Tensor, xy: torch.Tensor,
     centre is tracked by pyramidal Lucas-Kanade from its place on the plane into the desired image
     warped by it (a patch off the plane, on an object, moves by its parallax; at most ``reach``
     patches), then mapped by the homography. Where the images align worse than PLANE_MIN_CC, or
-    no fit exists, the pair gets :func:`lucas_kanade_polish` instead. ``current``, ``desired``: RGB
+    no fit exists, the pair gets :func:`lucas_kanade_polish` instead, and so does a patch whose
+    match on the plane lands more than PLANE_MARGIN patches outside the desired image. ``current``, ``desired``: RGB
     [B, 3, H, W], 0-255. No gradient. -> (matches [B, N, 2] on ``xy``'s device, the alignment's
     coefficient [B], -1 where it failed)."""
     import cv2
@@ -307,6 +313,9 @@ def plane_polish(current: torch.Tensor, desired: torch.Tensor, xy: torch.Tensor,
     if confidence is not None:
         w = w * np.clip(confidence.detach().double().cpu().numpy(), 1e-6, None) ** 2
     out, coefficient = q.copy(), np.full(B, -1.0)
+    on_plane = np.zeros((B, N), bool)  # where the plane's match is taken
+    lower = -0.5 - PLANE_MARGIN * scale  # OpenCV pixels: the image widened by PLANE_MARGIN patches
+    upper = np.array([W, H_img]) - 0.5 + PLANE_MARGIN * scale
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
     for b in range(B):
         H0 = fit_homography(p, q[b], w[b])
@@ -328,16 +337,15 @@ def plane_polish(current: torch.Tensor, desired: torch.Tensor, xy: torch.Tensor,
         tracked = tracked.reshape(-1, 2).astype(np.float64)
         ok = status.reshape(-1).astype(bool) & np.isfinite(tracked).all(axis=1) & (np.abs(tracked - p) <= reach * scale).all(axis=1)
         moved = apply_homography(H, np.where(ok[:, None], tracked, p))
-        if not np.isfinite(moved).all():
-            coefficient[b] = -1.0
-            continue
-        out[b] = moved
+        on_plane[b] = np.isfinite(moved).all(axis=1) & (moved >= lower).all(axis=1) & (moved <= upper).all(axis=1)
+        out[b] = np.where(on_plane[b][:, None], moved, q[b])
     result = torch.from_numpy((out + 0.5) / scale).to(xy.device, torch.float32)
-    failed = torch.from_numpy(coefficient < PLANE_MIN_CC)
-    if failed.any():
-        idx = failed.nonzero().squeeze(1).to(xy.device)
-        result[idx] = lucas_kanade_polish(current[idx.cpu()], desired[idx.cpu()], xy[idx], grid,
-                                          None if weights is None else weights[idx], reach)
+    rest = torch.from_numpy(~on_plane)  # [B, N]: patches the plane does not place
+    pairs = rest.any(dim=1).nonzero().squeeze(1)
+    if len(pairs):
+        lk = lucas_kanade_polish(current[pairs], desired[pairs], xy[pairs.to(xy.device)], grid,
+                                 None if weights is None else weights[pairs.to(weights.device)], reach)
+        result[pairs.to(xy.device)] = torch.where(rest[pairs].unsqueeze(-1).to(xy.device), lk, result[pairs.to(xy.device)])
     return result, torch.from_numpy(coefficient).to(xy.device, torch.float32)
 
 
