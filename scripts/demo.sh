@@ -29,9 +29,9 @@ step "5/6 closed loop: cnstrain eval on 4 episodes of $BENCH (the demo policy, t
 "$BIN/cnstrain" eval --policy "$RUN" --bench "$BENCH" --episodes 4 --max-steps 300 --out "$DEMO/eval/tiny-P" --no-progress
 "$BIN/cnstrain" eval --policy pbvs-oracle --bench "$BENCH" --episodes 4 --max-steps 300 --out "$DEMO/eval/pbvs-oracle" --no-progress
 
-SHIPPED=policies/cpu-P-near-error-short-lk
+SHIPPED=policies/cpu-P-near-error-short-plane
 NEAR=manifests/benchmarks/sim-v1-near.json
-step "6/6 the shipped policy (with the Kalman smoothing and the Lucas-Kanade polish its card holds): cnstrain eval --policy $SHIPPED on 10 episodes of $NEAR, then the PBVS oracle"
+step "6/6 the shipped policy (with the Kalman smoothing and the ground-plane polish its card holds): cnstrain eval --policy $SHIPPED on 10 episodes of $NEAR, then the PBVS oracle"
 "$BIN/cnstrain" eval --policy "$SHIPPED" --bench "$NEAR" --episodes 10 --out "$DEMO/eval/shipped-near" --no-progress --label shipped
 "$BIN/cnstrain" eval --policy pbvs-oracle --bench "$NEAR" --episodes 10 --out "$DEMO/eval/pbvs-oracle-near" --no-progress
 "$BIN/python" - "$DEMO/eval/shipped-near" "$DEMO/eval/pbvs-oracle-near" <<'PY'

@@ -201,10 +201,12 @@ with the share of matches more than 6 px off); on the tuning pairs 0.6 gave the 
 direction term of 0.4-0.8."""
 PLANE_ITERATIONS = 50
 """``plane_polish``: ECC iterations per pyramid level."""
-PLANE_MARGIN = 0.5
+PLANE_MARGIN = 1.0
 """``plane_polish``: a patch whose match on the plane lands farther than this many patches
 outside the desired image keeps the similarity polish: it is not seen there, and beyond the
-plane's horizon (large relative tilts) the homography sends it arbitrarily far."""
+plane's horizon (large relative tilts) the homography sends it arbitrarily far (on default-pose
+val pairs, thousands of patches). Chosen on the tuning pairs (0.5, 1, 2, 4 patches: direction
+term 0.087, 0.086, 0.087, 0.088; without the rule 0.090)."""
 
 
 def fit_homography(src, dst, weights, scales: tuple[float, ...] = (16.0, 8.0, 4.0)):

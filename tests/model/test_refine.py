@@ -457,10 +457,10 @@ def test_plane_polish_aligns_a_fine_texture_that_the_pyramid_loses():
 
 
 def test_plane_polish_leaves_patches_that_land_outside_the_desired_image_to_the_similarity_polish():
-    """Under a 2x zoom the outer patch centres land outside the desired image: those more than
+    """Under a 2.2x zoom the outer patch centres land outside the desired image: those more than
     PLANE_MARGIN patches out keep lucas_kanade_polish's matches (the plane would send them
     anywhere beyond its horizon), the others are placed on the plane. (The rule reads the
-    tracked point, within one patch of the plane's, i.e. 2 patches of the truth here.)"""
+    tracked point, within one patch of the plane's, i.e. 2.2 patches of the truth here.)"""
     import cv2
     import numpy as np
 
@@ -469,17 +469,19 @@ def test_plane_polish_leaves_patches_that_land_outside_the_desired_image_to_the_
 
     cur = textured(seed=7)
     c = 63.5
-    H = np.array([[2.0, 0.0, c - 2.0 * c], [0.0, 2.0, c - 2.0 * c], [0.0, 0.0, 1.0]])
+    z = 2.2
+    H = np.array([[z, 0.0, c - z * c], [0.0, z, c - z * c], [0.0, 0.0, 1.0]])
     des = cv2.warpPerspective(cur, H, (128, 128), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
     grid = (8, 8)
     p = patch_positions(*grid).double().numpy() * 16 - 0.5
     truth = torch.from_numpy((apply_homography(H, p) + 0.5) / 16).float()[None]
     start = truth.clamp(0.2, 7.8)  # what a matcher gives: inside the image
     to_t = lambda im: torch.from_numpy(im).permute(2, 0, 1)[None]  # noqa: E731
-    got, cc = plane_polish(to_t(cur), to_t(des), start, grid, torch.ones(1, 64), torch.ones(1, 64))
-    out = ((truth < -PLANE_MARGIN - 2.0) | (truth > 8 + PLANE_MARGIN + 2.0)).any(dim=-1)[0]
+    seen = ((truth > 0) & (truth < 8)).all(dim=-1).float()  # the visibility a matcher would give
+    got, cc = plane_polish(to_t(cur), to_t(des), start, grid, seen, torch.ones(1, 64))
+    out = ((truth < -PLANE_MARGIN - z) | (truth > 8 + PLANE_MARGIN + z)).any(dim=-1)[0]
     assert 0 < int(out.sum()) < 64 and float(cc[0]) > 0.9
-    lk = lucas_kanade_polish(to_t(cur), to_t(des), start, grid, torch.ones(1, 64))
+    lk = lucas_kanade_polish(to_t(cur), to_t(des), start, grid, seen)
     assert torch.equal(got[0, out], lk[0, out])
     inner = ((truth > 1.0) & (truth < 7.0)).all(dim=-1)[0]
     assert ((got - truth).norm(dim=-1)[0, inner] * 16).max() < 0.3
