@@ -143,6 +143,20 @@ LK_LEVELS = 2
 """``lucas_kanade_polish``: pyramid levels above the image itself."""
 
 
+def _track(current, aligned, points, start):
+    """OpenCV's pyramidal Lucas-Kanade (LK_WINDOW, LK_LEVELS, 30 iterations) of ``points``
+    [N, 2] (float32, OpenCV pixels) of the grey image ``current`` into ``aligned``, started at
+    ``start`` [N, 2]. -> (tracked [N, 2] float64, found [N] bool)."""
+    import cv2
+    import numpy as np
+
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
+    tracked, status, _err = cv2.calcOpticalFlowPyrLK(current, aligned, points.reshape(-1, 1, 2), start.reshape(-1, 1, 2).copy(),
+                                                     winSize=(LK_WINDOW, LK_WINDOW), maxLevel=LK_LEVELS, criteria=criteria,
+                                                     flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    return tracked.reshape(-1, 2).astype(np.float64), status.reshape(-1).astype(bool)
+
+
 @torch.no_grad()
 def lucas_kanade_polish(current: torch.Tensor, desired: torch.Tensor, xy: torch.Tensor, grid: tuple[int, int],
                         weights: torch.Tensor | None = None, reach: float = 1.0) -> torch.Tensor:
@@ -170,7 +184,6 @@ def lucas_kanade_polish(current: torch.Tensor, desired: torch.Tensor, xy: torch.
     p_cur = (src[0].double().cpu().numpy() * scale - 0.5).astype(np.float32).reshape(-1, 1, 2)  # OpenCV: pixel centres at integers
     q = xy.double().cpu().numpy() * scale  # [B, N, 2] desired pixels, centres at +0.5
     out = q.copy()
-    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
     for b in range(B):
         Ab, tb = A[b], t[b]
         if abs(np.linalg.det(Ab)) < 1e-9:
@@ -180,10 +193,9 @@ def lucas_kanade_polish(current: torch.Tensor, desired: torch.Tensor, xy: torch.
         des_w = cv2.warpAffine(_gray(desired[b]), M, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                borderMode=cv2.BORDER_REPLICATE)
         start = (np.linalg.solve(Ab, (q[b] - tb).T).T - 0.5).astype(np.float32).reshape(-1, 1, 2)
-        tracked, status, _err = cv2.calcOpticalFlowPyrLK(_gray(current[b]), des_w, p_cur, start.copy(), winSize=(LK_WINDOW, LK_WINDOW),
-                                                         maxLevel=LK_LEVELS, criteria=criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-        back = (tracked.reshape(-1, 2).astype(np.float64) + 0.5) @ Ab.T + tb
-        ok = status.reshape(-1).astype(bool) & np.isfinite(back).all(axis=1)
+        tracked, found = _track(_gray(current[b]), des_w, p_cur, start)
+        back = (tracked + 0.5) @ Ab.T + tb
+        ok = found & np.isfinite(back).all(axis=1)
         ok &= (np.abs(back - q[b]) <= reach * scale).all(axis=1)
         out[b, ok] = back[ok]
     return torch.from_numpy(out / scale).to(xy.device, torch.float32)
@@ -318,7 +330,6 @@ def plane_polish(current: torch.Tensor, desired: torch.Tensor, xy: torch.Tensor,
     on_plane = np.zeros((B, N), bool)  # where the plane's match is taken
     lower = -0.5 - PLANE_MARGIN * scale  # OpenCV pixels: the image widened by PLANE_MARGIN patches
     upper = np.array([W, H_img]) - 0.5 + PLANE_MARGIN * scale
-    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
     for b in range(B):
         H0 = fit_homography(p, q[b], w[b])
         if H0 is None:
@@ -333,11 +344,8 @@ def plane_polish(current: torch.Tensor, desired: torch.Tensor, xy: torch.Tensor,
             continue
         aligned = cv2.warpPerspective(des, H, (W, H_img), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                       borderMode=cv2.BORDER_REPLICATE)
-        start = p.astype(np.float32).reshape(-1, 1, 2)
-        tracked, status, _err = cv2.calcOpticalFlowPyrLK(cur, aligned, start, start.copy(), winSize=(LK_WINDOW, LK_WINDOW),
-                                                         maxLevel=LK_LEVELS, criteria=criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-        tracked = tracked.reshape(-1, 2).astype(np.float64)
-        ok = status.reshape(-1).astype(bool) & np.isfinite(tracked).all(axis=1) & (np.abs(tracked - p) <= reach * scale).all(axis=1)
+        tracked, found = _track(cur, aligned, p.astype(np.float32), p.astype(np.float32))
+        ok = found & np.isfinite(tracked).all(axis=1) & (np.abs(tracked - p) <= reach * scale).all(axis=1)
         moved = apply_homography(H, np.where(ok[:, None], tracked, p))
         on_plane[b] = np.isfinite(moved).all(axis=1) & (moved >= lower).all(axis=1) & (moved <= upper).all(axis=1)
         out[b] = np.where(on_plane[b][:, None], moved, q[b])

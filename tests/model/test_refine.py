@@ -285,18 +285,23 @@ def test_lucas_kanade_polish_recovers_a_known_similarity_to_a_fraction_of_a_pixe
     assert (both[1] - patch_positions(*grid)).abs().max() < 0.01
 
 
+def polishing_net(**keys):
+    """A small seeded refined-match network with the "error" head and ``refine_lk`` (plus
+    ``keys``), and a textured 64 px pair shifted by (3, -2) px: (config, net, current, desired)."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(image_size=64, width=32, depth=1, heads=2, matching_layers=("self", "cross"), fine_width=8,
+                      controller_width=32, controller_depth=1, anchors=2, refine=True, refine_width=8, refine_crop=16,
+                      controller_head="error", refine_lk=True, **keys)
+    cur = torch.from_numpy(textured(64, seed=3)).permute(2, 0, 1)[None]
+    return cfg, CNSNet(cfg).eval(), cur, torch.roll(cur, shifts=(3, -2), dims=(-2, -1))
+
+
 def test_the_controller_reads_the_polished_matches_with_refine_lk():
     """With model.refine_lk the network's polished matches are lucas_kanade_polish of its refined
     ones (weighted by the visibility it gives them), and its velocity is the controller's on them."""
     from cnstrain.model.refine import lucas_kanade_polish
 
-    torch.manual_seed(0)
-    cfg = ModelConfig(image_size=64, width=32, depth=1, heads=2, matching_layers=("self", "cross"), fine_width=8,
-                      controller_width=32, controller_depth=1, anchors=2, refine=True, refine_width=8, refine_crop=16,
-                      controller_head="error", refine_lk=True)
-    net = CNSNet(cfg).eval()
-    cur = torch.from_numpy(textured(64, seed=3)).permute(2, 0, 1)[None]
-    des = torch.roll(cur, shifts=(3, -2), dims=(-2, -1))
+    cfg, net, cur, des = polishing_net()
     with torch.no_grad():
         out = net(cur, des)
         w = torch.sigmoid(out.visibility_logit)
@@ -414,13 +419,7 @@ def test_the_controller_reads_the_plane_polished_matches_with_refine_plane():
     the key needs refine_lk."""
     from cnstrain.model.refine import plane_polish
 
-    torch.manual_seed(0)
-    cfg = ModelConfig(image_size=64, width=32, depth=1, heads=2, matching_layers=("self", "cross"), fine_width=8,
-                      controller_width=32, controller_depth=1, anchors=2, refine=True, refine_width=8, refine_crop=16,
-                      controller_head="error", refine_lk=True, refine_plane=True)
-    net = CNSNet(cfg).eval()
-    cur = torch.from_numpy(textured(64, seed=3)).permute(2, 0, 1)[None]
-    des = torch.roll(cur, shifts=(3, -2), dims=(-2, -1))
+    _, net, cur, des = polishing_net(refine_plane=True)
     with torch.no_grad():
         out = net(cur, des)
         w = torch.sigmoid(out.visibility_logit)
