@@ -22,13 +22,20 @@ from .recipe import load_train_recipe
 from .train import Streams, validation_loss
 
 
-def val_losses(recipe_path: str, weights: list[str], overrides: list[str] = ()) -> list[dict]:
+def load_with_settings(path, settings: list[str] = ()):
+    """The weights at ``path`` with ``--model`` settings applied (:func:`cnstrain.export.with_model_settings`)."""
+    from .export import with_model_settings
+
+    return with_model_settings(load_model(path), list(settings), path)
+
+
+def val_losses(recipe_path: str, weights: list[str], overrides: list[str] = (), settings: list[str] = ()) -> list[dict]:
     recipe = load_train_recipe(recipe_path, list(overrides))
     paths = [model_file(w) for w in weights]  # a wrong path fails before any data is read
     streams = Streams(recipe, 0, 1)
     out = []
     for path in paths:
-        model = load_model(path)
+        model = load_with_settings(path, settings)
         if model.config.image_size != recipe.model.image_size:
             raise UserError(f"weights are for {model.config.image_size} px images, the recipe's model for {recipe.model.image_size}", path)
         v = validation_loss(model, streams.val_iter, recipe, torch.device("cpu"))
@@ -207,33 +214,104 @@ def match_oracle_table(model, recipe) -> dict:
             "mean_weight_unseen": unseen_weight / max(1, counts["unseen"]), "tail_px": MATCH_TAIL_PX}
 
 
+ROLL_BINS_DEG = (0.0, 45.0, 90.0, 135.0, 180.0)
+"""``--bins``: edges of the |in-plane rotation| bins (degrees)."""
+TILT_BINS_DEG = (0.0, 15.0, 30.0, 45.0, 60.0, 180.0)
+"""``--bins``: edges of the tilt bins (angle between the optical axes, degrees)."""
+
+
+@torch.no_grad()
+def binned_table(model, recipe) -> dict:
+    """Where matching breaks: on the validation batches, coarse match accuracy (the share of
+    seen patches whose argmax lies within one patch of the truth, pooled over the bin's pairs)
+    and the direction term, binned by the pair's relative in-plane rotation and by its tilt
+    (:func:`cnsdata.geometry.roll_and_tilt` of the relative pose, which the label's inverse PBVS
+    gives back exactly). -> {"pairs", "roll": [rows], "tilt": [rows]}, a row per bin:
+    {"lo", "hi", "pairs", "match_acc", "dir"}."""
+    import numpy as np
+    import torch.nn.functional as F
+
+    from cnsdata.geometry import inverse_pbvs, roll_and_tilt
+
+    from .losses import in_window
+
+    it = Streams(recipe, 0, 1).val_iter()
+    if it is None:
+        raise UserError("the recipe's data sources have no val samples")
+    model.eval()
+    rolls, tilts, dirs, hits, seens = [], [], [], [], []
+    for i, b in enumerate(it):
+        if i >= recipe.train.val_batches:
+            break
+        truth = b.get("match_xy")
+        out = model(b["current"], b["desired"], truth)
+        label = b["label"].float()
+        dirs.append((1.0 - F.cosine_similarity(out.direction.float(), label, dim=-1, eps=1e-12)).numpy())
+        if truth is not None:
+            seen = torch.isfinite(truth).all(dim=-1)
+            hits.append(in_window(out, truth).sum(dim=-1).numpy())
+            seens.append(seen.sum(dim=-1).numpy())
+        for v in b["label"].double().numpy():
+            roll, tilt = roll_and_tilt(inverse_pbvs(v)[:3, :3])
+            rolls.append(abs(roll))
+            tilts.append(tilt)
+    if not dirs:
+        raise UserError("the recipe's data sources have no val samples")
+    d = np.concatenate(dirs)
+    h = np.concatenate(hits) if hits else None
+    n = np.concatenate(seens) if seens else None
+
+    def rows(values, edges):
+        values = np.asarray(values)
+        out = []
+        for k, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+            last = k == len(edges) - 2
+            m = (values >= lo) & ((values <= hi) if last else (values < hi))
+            acc = float(h[m].sum() / n[m].sum()) if h is not None and n[m].sum() else float("nan")
+            out.append({"lo": lo, "hi": hi, "pairs": int(m.sum()), "match_acc": acc,
+                        "dir": float(d[m].mean()) if m.any() else float("nan")})
+        return out
+
+    return {"pairs": int(len(d)), "roll": rows(rolls, ROLL_BINS_DEG), "tilt": rows(tilts, TILT_BINS_DEG)}
+
+
 def configure_parser(p) -> None:
     p.add_argument("recipe", help="training recipe whose data and validation settings to use")
     p.add_argument("weights", nargs="*", help="run directory, checkpoint folder or model.safetensors")
     p.add_argument("--constant", action="store_true",
                    help="also score the best constant prediction (fitted on the train split) on the same batches")
     add_set_argument(p)
+    p.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
+                   help="change a model config key that leaves the weights as they are, for every weights "
+                        "(e.g. rotation_search=true; repeatable)")
     p.add_argument("--arrival", action="store_true",
                    help="also score the predicted speed as an arrival test (precision and recall of "
                         "'below a threshold' against the success tolerance) and suggest --arrive")
     p.add_argument("--match-oracle", action="store_true",
                    help="refined-match policies: the direction term with classes of the refined matches "
                         "swapped for the exact ones (what limits it)")
+    p.add_argument("--bins", action="store_true",
+                   help="also the coarse match accuracy and the direction term binned by the pairs' in-plane "
+                        "rotation and tilt (where matching breaks)")
     p.add_argument("--json", action="store_true", help="one JSON object per line")
 
 
 def run(args) -> int:
     if not args.weights and not args.constant:
         raise UserError("name at least one set of weights, or --constant")
-    rows = val_losses(args.recipe, args.weights, args.set) if args.weights else []
+    rows = val_losses(args.recipe, args.weights, args.set, args.model) if args.weights else []
     if args.arrival:
         recipe = load_train_recipe(args.recipe, list(args.set))
         for row in rows:
-            row["arrival"] = arrival_table(load_model(row["weights"]), recipe)
+            row["arrival"] = arrival_table(load_with_settings(row["weights"], args.model), recipe)
     if args.match_oracle:
         recipe = load_train_recipe(args.recipe, list(args.set))
         for row in rows:
-            row["match_oracle"] = match_oracle_table(load_model(row["weights"]), recipe)
+            row["match_oracle"] = match_oracle_table(load_with_settings(row["weights"], args.model), recipe)
+    if args.bins:
+        recipe = load_train_recipe(args.recipe, list(args.set))
+        for row in rows:
+            row["bins"] = binned_table(load_with_settings(row["weights"], args.model), recipe)
     if args.constant:
         rows.append(constant_baseline(load_train_recipe(args.recipe, list(args.set))))
     for row in rows:
@@ -249,6 +327,13 @@ def run(args) -> int:
                 for t in a["thresholds"]:
                     print(f"    speed < {t['arrive']:<5g} {t['below']:.3f} of pairs, precision {t['precision']:.3f}, recall {t['recall']:.3f}")
                 print(f"  suggested --arrive {a['suggested']:g}")
+            if "bins" in row:
+                t = row["bins"]
+                for key, title in (("roll", "|in-plane rotation|"), ("tilt", "tilt")):
+                    print(f"  by {title} ({t['pairs']} pairs):")
+                    for r in t[key]:
+                        print(f"    {r['lo']:5.0f}-{r['hi']:<5.0f} deg  {r['pairs']:4d} pairs  match accuracy "
+                              f"{r['match_acc']:.3f}  dir {r['dir']:.4f}")
             if "match_oracle" in row:
                 m = row["match_oracle"]
                 print(f"  match oracle on {m['pairs']} pairs: out of reach {m['out_of_reach_share_of_seen']:.3f} of seen, "

@@ -23,6 +23,7 @@ from .se3 import (
     make_pose,
     pose_errors,
     relative_pose,
+    roll_and_tilt,
     quat_from_matrix,
     rotvec,
     se3_exp,

@@ -93,6 +93,21 @@ def pose_errors(T_world_des: np.ndarray, T_world_cur: np.ndarray) -> tuple[float
     return float(np.linalg.norm(T[:3, 3])), float(np.degrees(np.linalg.norm(rotvec(T[:3, :3]))))
 
 
+def roll_and_tilt(R: np.ndarray) -> tuple[float, float]:
+    """(in-plane rotation, tilt), degrees, of a relative camera rotation ``R`` (``T_des_cur``'s).
+
+    The swing-twist decomposition about the optical axis z: R = swing @ twist, twist a rotation
+    about z by the in-plane angle (in (-180, 180]: how far the image content turns about the
+    principal point), swing a rotation about an axis in the image plane by the tilt (in
+    [0, 180]: the angle between the two optical axes, the change of viewpoint out of the
+    image plane)."""
+    x, y, z, w = quat_from_matrix(R)
+    roll = 2.0 * math.degrees(math.atan2(z, w)) if abs(z) + abs(w) > 1e-12 else 180.0
+    roll = (roll + 180.0) % 360.0 - 180.0
+    tilt = math.degrees(math.acos(max(-1.0, min(1.0, float(np.asarray(R)[2, 2])))))
+    return (180.0 if roll == -180.0 else roll), tilt
+
+
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = WORLD_UP) -> np.ndarray:
     """``T_world_cam`` of a camera at ``eye`` whose optical axis points at ``target``.
 

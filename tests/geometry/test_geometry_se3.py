@@ -1,5 +1,6 @@
 """Poses, look-at, hemisphere poses and SE(3) integration."""
 
+import pytest
 import numpy as np
 from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
@@ -116,3 +117,22 @@ def test_rotvec_equals_scipy():
         got = rotvec(Rotation.from_rotvec(np.pi * np.eye(3)[i]).as_matrix())
         assert abs(np.linalg.norm(got) - np.pi) < 1e-9
         np.testing.assert_allclose(Rotation.from_rotvec(got).as_matrix(), Rotation.from_rotvec(np.pi * np.eye(3)[i]).as_matrix(), atol=1e-9)
+
+
+def test_roll_and_tilt_recover_a_composed_swing_and_twist():
+    """R = swing(tilt about an in-plane axis) @ twist(roll about z): both angles come back, the
+    roll with its sign and wrapped to (-180, 180], for any in-plane axis of the swing."""
+    from scipy.spatial.transform import Rotation
+
+    from cnsdata.geometry import roll_and_tilt
+
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        roll, tilt, axis_deg = rng.uniform(-179.9, 179.9), rng.uniform(0.0, 170.0), rng.uniform(0.0, 360.0)
+        a = np.radians(axis_deg)
+        swing = Rotation.from_rotvec(np.radians(tilt) * np.array([np.cos(a), np.sin(a), 0.0]))
+        R = (swing * Rotation.from_euler("z", roll, degrees=True)).as_matrix()
+        got_roll, got_tilt = roll_and_tilt(R)
+        assert got_roll == pytest.approx(roll, abs=1e-6) and got_tilt == pytest.approx(tilt, abs=1e-6)
+    assert roll_and_tilt(Rotation.from_euler("z", 180, degrees=True).as_matrix()) == pytest.approx((180.0, 0.0))
+    assert roll_and_tilt(Rotation.from_euler("z", 270, degrees=True).as_matrix()) == pytest.approx((-90.0, 0.0))

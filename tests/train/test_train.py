@@ -445,3 +445,35 @@ def test_match_oracle_table_against_a_direct_computation(depth_dataset, tmp_path
         assert 0.0 <= got[key] <= 1.0
     with pytest.raises(UserError, match="model.refine"):
         match_oracle_table(CNSNet(ModelConfig(**{**recipe.model.to_dict(), "refine": False})), recipe)
+
+
+def test_binned_table_partitions_the_validation_pairs(depth_dataset):
+    """cnstrain val --bins: every val pair falls in one in-plane rotation bin and one tilt bin;
+    the pooled match accuracy and the mean direction term over the bins are the validation's
+    (val_match_acc, val_loss_dir)."""
+    import numpy as np
+
+    from cnstrain.model import CNSNet
+    from cnstrain.train import Streams, validation_loss
+    from cnstrain.val import binned_table
+
+    recipe = load_train_recipe(TINY_P, overrides(depth_dataset, "train.val_batches=2", "data.matches=true"))
+    torch.manual_seed(0)
+    model = CNSNet(recipe.model).eval()
+    got = binned_table(model, recipe)
+    ref = validation_loss(model, Streams(recipe, 0, 1).val_iter, recipe, torch.device("cpu"))
+    for key in ("roll", "tilt"):
+        rows = [r for r in got[key] if r["pairs"]]
+        assert sum(r["pairs"] for r in got[key]) == got["pairs"] > 0
+        n = np.array([r["pairs"] for r in rows])
+        assert float((np.array([r["dir"] for r in rows]) * n).sum() / n.sum()) == pytest.approx(ref["val_loss_dir"], abs=1e-5)
+    # pooled accuracy: weights are seen patches per bin, so check the one-bin-wide table instead
+    import cnstrain.val as val
+
+    old = val.ROLL_BINS_DEG
+    try:
+        val.ROLL_BINS_DEG = (0.0, 180.0)
+        one = binned_table(model, recipe)["roll"][0]
+    finally:
+        val.ROLL_BINS_DEG = old
+    assert one["pairs"] == got["pairs"] and one["match_acc"] == pytest.approx(ref["val_match_acc"], abs=1e-9)
