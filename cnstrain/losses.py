@@ -37,12 +37,29 @@ def match_targets(match_xy: torch.Tensor, grid: tuple[int, int]) -> tuple[torch.
     return torch.where(seen, row * W16 + col, torch.zeros_like(col)), seen
 
 
+def aligned_truth(pred: ServoOutput, match_xy: torch.Tensor) -> torch.Tensor:
+    """The true landing points in the frame S is over: ``match_xy`` itself, or with
+    ``model.align_passes`` mapped into the aligned image by the inverse of ``pred.align_map``
+    (NaN where that lands outside the image: the patch is not seen there)."""
+    if pred.align_map is None:
+        return match_xy
+    from .model.align import map_points
+
+    H16, W16 = pred.grid
+    xy = map_points(torch.linalg.inv(pred.align_map.double()), torch.nan_to_num(match_xy, nan=0.0))
+    inside = (torch.isfinite(match_xy).all(dim=-1) & torch.isfinite(xy).all(dim=-1)
+              & (xy[..., 0] >= 0) & (xy[..., 0] <= W16) & (xy[..., 1] >= 0) & (xy[..., 1] <= H16))
+    return torch.where(inside.unsqueeze(-1), xy, torch.full_like(xy, float("nan")))
+
+
 def matching_loss(pred: ServoOutput, match_xy: torch.Tensor, target: str = "cell") -> torch.Tensor:
     """Coarse-level match supervision: the mean over seen current patches of the cross-entropy
     of their row of the score matrix against the truth, as detector-free matchers supervise
     their coarse level. ``target="cell"``: -log S[i, t_i], t_i the desired patch holding the
     true landing point; ``"bilinear"``: against :func:`bilinear_targets` (sub-patch position
-    kept). fp32; 0 (with a gradient of zeros) when no patch of the batch is seen."""
+    kept). With an aligned S the truth is taken in the aligned image (:func:`aligned_truth`).
+    fp32; 0 (with a gradient of zeros) when no patch of the batch is seen."""
+    match_xy = aligned_truth(pred, match_xy)
     log_S = pred.log_scores if pred.log_scores is not None else pred.scores.clamp_min(1e-30).log()
     with torch.autocast(device_type=match_xy.device.type, enabled=False):
         log_S = log_S.float()
@@ -63,7 +80,7 @@ def in_window(pred: ServoOutput, match_xy: torch.Tensor, radius_patches: float =
     the coarse match (the centre of the argmax of the learned S, not a teacher's mix) along
     both axes: those the refiner can reach, where its loss and error are taken."""
     S = pred.log_scores if pred.log_scores is not None else pred.scores
-    centre = argmax_centres(S, pred.grid)
+    centre = pred.coarse_xy if pred.coarse_xy is not None else argmax_centres(S, pred.grid)
     seen = torch.isfinite(match_xy).all(dim=-1)
     return seen & ((centre - torch.nan_to_num(match_xy, nan=0.0)).abs() <= radius_patches).all(dim=-1)
 

@@ -134,6 +134,21 @@ class ModelConfig:
     Four coarse passes instead of one; needs a square patch grid. With ``refine`` it is meant
     with ``refine_align`` (the refiner's crops follow the turn)."""
 
+    turn_margin: float = optional_key(0.25)
+    """``rotation_search``: a quarter turn replaces the desired image as given only when its mean
+    confidence is above (1 + turn_margin) times the given one's (0: the most confident turn)."""
+
+    align_passes: int = optional_key(0)
+    """With ``refine``: after the coarse matching (and the quarter-turn search), this many times
+    fit a global map to the coarse matches by RANSAC (a similarity first, then homographies:
+    cnstrain.model.align), warp the desired image by it into the current image's frame and match
+    again; the refiner works on the aligned pair and its matches are mapped back into the
+    desired image's own coordinates. For wide viewpoint changes: a matcher trained on near poses
+    then sees a near pair (docs/model.md). One coarse pass more per alignment pass; 0: off."""
+
+    align_threshold: float = optional_key(1.0)
+    """``align_passes``: RANSAC's inlier distance, in patches."""
+
     match_certainty: bool = optional_key(False)
     """With ``refine``: a head on the refiner's last hidden layer (it sees both crops) giving
     the logit that the true landing point is within the refiner's reach (one patch of the
@@ -201,6 +216,14 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.rotation_search must be true or false, got {self.rotation_search!r}")
         if self.rotation_search and self.matches_from == "truth":
             raise ValueError("ModelConfig.rotation_search needs learned matches (matches_from = 'learned')")
+        if isinstance(self.turn_margin, bool) or not isinstance(self.turn_margin, (int, float)) or not self.turn_margin >= 0:
+            raise ValueError(f"ModelConfig.turn_margin must be a number >= 0, got {self.turn_margin!r}")
+        if isinstance(self.align_passes, bool) or not isinstance(self.align_passes, int) or not 0 <= self.align_passes <= 4:
+            raise ValueError(f"ModelConfig.align_passes must be an integer in [0, 4], got {self.align_passes!r}")
+        if self.align_passes and not self.refine:
+            raise ValueError("ModelConfig.align_passes needs refine = true (the refined matches are mapped back)")
+        if isinstance(self.align_threshold, bool) or not isinstance(self.align_threshold, (int, float)) or not self.align_threshold > 0:
+            raise ValueError(f"ModelConfig.align_threshold must be a positive number of patches, got {self.align_threshold!r}")
         if not isinstance(self.match_certainty, bool):
             raise ValueError(f"ModelConfig.match_certainty must be true or false, got {self.match_certainty!r}")
         if self.match_certainty and not self.refine:

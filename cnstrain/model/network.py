@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -17,8 +18,9 @@ from .backbone import RopeViT
 from .config import ModelConfig
 from .controller import Controller, displacements
 from .fine import FineCNN, Fusion
+from .align import map_points, robust_map, turn_map, warp_to_current
 from .matching import MatchingTransformer, score_matrix, true_score_matrix
-from .refine import FineMatcher, local_expectation, lucas_kanade_polish, plane_polish
+from .refine import FineMatcher, argmax_centres, local_expectation, lucas_kanade_polish, plane_polish
 from .pretrained import PretrainedBackbone, TimmViTB16, load_timm_vit_b16
 from .representation import representation_channels, representation_M, representation_P, representation_S
 from .rope import patch_positions
@@ -49,6 +51,14 @@ class ServoOutput(NamedTuple):
     """[B, N_c, 2] the refined matches polished by Lucas-Kanade tracking (``model.refine_lk``;
     against the ground plane's motion with ``model.refine_plane``),
     desired patch units, no gradient: what the controller reads then."""
+
+    coarse_xy: torch.Tensor | None = None
+    """[B, N_c, 2] the coarse matches (argmax centres) in desired patch units, where S does not
+    index the desired image's own patches (``model.align_passes``: S is over the aligned image's);
+    None: the argmax centres of ``log_scores`` / ``scores``."""
+    align_map: torch.Tensor | None = None
+    """[B, 3, 3] (``model.align_passes``) the map from the aligned image, in the current image's
+    frame, to the desired image (patch units): what S and the refiner saw is desired(H p)."""
 
     @property
     def read_xy(self) -> torch.Tensor | None:
@@ -113,7 +123,7 @@ class CNSNet(nn.Module):
         return xy.T.reshape(1, 2, *grid)
 
     def forward(self, current: torch.Tensor, desired: torch.Tensor, match_xy: torch.Tensor | None = None,
-                teacher: float = 0.0) -> ServoOutput:
+                teacher: float = 0.0, prior_map: torch.Tensor | None = None) -> ServoOutput:
         """current, desired: uint8 RGB [B, 3, H, W], H and W multiples of the patch;
         ``match_xy`` [B, N16, 2]: the ground-truth matches, read when
         ``config.matches_from == "truth"`` (then required) or ``teacher`` > 0.
@@ -138,7 +148,7 @@ class CNSNet(nn.Module):
             raise ValueError(f"image size {H} x {W} is not a multiple of the patch {p}")
         grid = (H // p, W // p)
         x = self.normalise(torch.cat([current, desired], dim=0))  # [2B, 3, H, W]
-        refined = vis_logit = cert_logit = polished = None
+        refined = vis_logit = cert_logit = polished = coarse_xy = H = None
         ctrl_xy = ctrl_w = None  # the matches the "error" head reads: [B, N, 2] patch units, [B, N]
 
         if self.config.matches_from == "truth":
@@ -155,17 +165,28 @@ class CNSNet(nn.Module):
             f_cur, f_des = self.matcher(feats[:B], feats[B:], grid)  # [B, N, C] each
             # (3) probabilistic matching (fp32).
             S, confidence, log_S = score_matrix(f_cur, f_des, self.config.temperature, return_log=True)  # [B, N, N], [B, N]
-            if self.config.rotation_search:
+            des_seen = x[B:]  # the desired image S is over
+            if self.config.align_passes:
+                S, confidence, log_S, f_cur, H, des_seen = self._align(feats, x[B:], grid, S, confidence, log_S, f_cur,
+                                                                       prior_map)
+                coarse_xy = map_points(H, argmax_centres(S, grid))
+            elif self.config.rotation_search:
                 S, confidence, log_S, f_cur = self._quarter_turn_search(feats, x[B:], grid, S, confidence, log_S, f_cur)
             if self.config.refine:
                 # (3b) sub-patch refinement and visibility; the controller reads those.
-                refined, hidden = self.refiner(x[:B], x[B:], local_expectation(S, grid), grid, return_hidden=True,
+                refined, hidden = self.refiner(x[:B], des_seen, local_expectation(S, grid), grid, return_hidden=True,
                                                weights=confidence)
                 vis_logit = self.visibility(f_cur).squeeze(-1).float()  # [B, N]
                 if self.config.match_certainty:
                     cert_logit = self.certainty(hidden).squeeze(-1).float()  # [B, N]
-                ctrl_xy = refined.detach()
+                if H is not None:  # back into the desired image's own coordinates
+                    refined = map_points(H, refined)
                 ctrl_w = torch.sigmoid((vis_logit if cert_logit is None else cert_logit).detach())
+                if H is not None:  # a match the map sends off to infinity is not seen
+                    lost = ~torch.isfinite(refined).all(dim=-1)
+                    refined = torch.where(lost.unsqueeze(-1), torch.zeros_like(refined), refined)
+                    ctrl_w = torch.where(lost, torch.zeros_like(ctrl_w), ctrl_w)
+                ctrl_xy = refined.detach()
                 if self.config.refine_plane:
                     polished = ctrl_xy = plane_polish(current, desired, ctrl_xy, grid, ctrl_w, confidence)[0]
                 elif self.config.refine_lk:
@@ -188,7 +209,8 @@ class CNSNet(nn.Module):
             if ctrl_xy is None:
                 ctrl_xy, ctrl_w = local_expectation(S, grid), confidence
         log_norm, direction = self._control(x, grid, S, ctrl_xy, ctrl_w)
-        return ServoOutput(log_norm, direction, S, confidence, grid, log_S, refined, vis_logit, cert_logit, polished)
+        return ServoOutput(log_norm, direction, S, confidence, grid, log_S, refined, vis_logit, cert_logit, polished,
+                           coarse_xy, H)
 
     def _control(self, x, grid, S, ctrl_xy, ctrl_w):
         """Steps (4)-(6) on normalised images x [2B, 3, H, W] (current then desired) and the score
@@ -218,12 +240,71 @@ class CNSNet(nn.Module):
         xy, w = match_xy.to(x.device).float(), weights.to(x.device).float()
         return self._control(x, grid, true_score_matrix(xy, grid)[0] * w.unsqueeze(-1), xy, w)
 
-    TURN_MARGIN = 0.25
-    """``rotation_search``: a quarter turn replaces the desired image as given only when its
-    mean confidence is more than 1 + TURN_MARGIN times the given one's. On 192 validation pairs
-    of near poses a margin of 0 turned 5 % of them (a wrong turn spins the camera), 0.25 none;
-    on cns poses (any in-plane rotation) it still picks the best turn for 82 % of the pairs
-    (0.91 at margin 0)."""
+    @property
+    def TURN_MARGIN(self) -> float:
+        """``rotation_search``: a quarter turn replaces the desired image as given only when its
+        mean confidence is more than 1 + TURN_MARGIN times the given one's (``config.turn_margin``;
+        settable on an instance). On 192 validation pairs of near poses a margin of 0 turned 5 % of
+        them with a matcher of December 2026 (a wrong turn spins the camera), 0.25 none; on cns
+        poses (any in-plane rotation) it still picked the best turn for 82 % of the pairs (0.91 at
+        margin 0)."""
+        return self.__dict__.get("_turn_margin", self.config.turn_margin)
+
+    @TURN_MARGIN.setter
+    def TURN_MARGIN(self, value: float) -> None:
+        self.__dict__["_turn_margin"] = float(value)
+
+    def _coarse(self, feats_cur, des_img, grid):
+        """Steps (1)-(3) against another desired image (normalised [B, 3, H, W]): (S, confidence,
+        log S, current features)."""
+        g_cur, g_des = self.matcher(feats_cur, self.backbone(des_img), grid)
+        S, c, log_S = score_matrix(g_cur, g_des, self.config.temperature, return_log=True)
+        return S, c, log_S, g_cur
+
+    def _align(self, feats, des, grid, S, confidence, log_S, f_cur, prior_map=None):
+        """``model.align_passes``: the coarse matching redone on the desired image aligned to the
+        current one (cnstrain.model.align). Start: ``prior_map`` if given, else the most confident
+        quarter turn (``rotation_search``, TURN_MARGIN over the given orientation) or the
+        desired image as given. Each pass fits a map to the coarse matches so far (their 3 x 3
+        expectations, mapped into the desired image) by RANSAC, a similarity on the first pass
+        from a turn and homographies after, warps the desired image by it and matches again; a
+        pair whose fit fails keeps what it had. -> (S, confidence, log S, current features, H
+        [B, 3, 3], the aligned desired image [B, 3, H, W]), S over the aligned image's patches."""
+        B, dev = des.shape[0], des.device
+        H = torch.eye(3, dtype=torch.float64).repeat(B, 1, 1)
+        seen = des
+        if prior_map is not None:
+            H = prior_map.detach().to(torch.float64).cpu().clone()
+            seen = warp_to_current(des, H, grid)
+            S, confidence, log_S, f_cur = self._coarse(feats[:B], seen, grid)
+        elif self.config.rotation_search:
+            cands = [(S, confidence, log_S, f_cur)]
+            for k in (1, 2, 3):
+                cands.append(self._coarse(feats[:B], torch.rot90(des, k, dims=(-2, -1)), grid))
+            score = torch.stack([c.mean(dim=-1) for _, c, _, _ in cands], dim=1)  # [B, 4]
+            other = score[:, 1:].argmax(dim=1) + 1
+            keep = score.gather(1, other[:, None]).squeeze(1) <= (1.0 + self.TURN_MARGIN) * score[:, 0]
+            pick = torch.where(keep, torch.zeros_like(other), other)  # [B]
+            rows = torch.arange(B, device=dev)
+            S, confidence, log_S, f_cur = (torch.stack(parts, dim=1)[rows, pick] for parts in zip(*cands))
+            H = torch.stack([turn_map(int(k), grid) for k in pick.tolist()])
+            seen = torch.stack([torch.rot90(des[b], int(k), dims=(-2, -1)) for b, k in enumerate(pick.tolist())])
+        src = patch_positions(*grid).double().numpy()
+        for p in range(self.config.align_passes):
+            kind = "similarity" if p == 0 and prior_map is None else "homography"
+            dst = map_points(H, local_expectation(S, grid)).double().cpu().numpy()  # [B, N, 2] desired
+            fits = [robust_map(src, dst[b], kind, self.config.align_threshold)[0] for b in range(B)]
+            ok = [b for b in range(B) if fits[b] is not None]
+            if not ok:
+                break
+            idx = torch.tensor(ok, device=dev)
+            H_new = torch.from_numpy(np.stack([fits[b] for b in ok]))
+            seen_new = warp_to_current(des[idx], H_new, grid)
+            S_n, c_n, log_n, f_n = self._coarse(feats[:B][idx], seen_new, grid)
+            S, confidence, log_S, f_cur, seen = (t.index_copy(0, idx, n) for t, n in
+                                                 ((S, S_n), (confidence, c_n), (log_S, log_n), (f_cur, f_n), (seen, seen_new)))
+            H[idx.cpu()] = H_new
+        return S, confidence, log_S, f_cur, H.to(dev, torch.float32), seen
 
     def _quarter_turn_search(self, feats, des, grid, S, confidence, log_S, f_cur):
         """``model.rotation_search``: the coarse matching of the current image against the

@@ -1,0 +1,88 @@
+"""Wide viewpoint changes: the coarse matching redone on the desired image aligned to the current one.
+
+A matcher trained on near poses finds the right patch for 0.86-0.90 of the patches while the
+in-plane rotation between the two images stays within about 45 degrees, and for 0.03-0.08 beyond
+90 (docs/results.md). The scenes are a textured ground plane with objects on it, so one global
+map (a similarity, then a homography) carries most of the way from one view to the other: fit
+it robustly (RANSAC) to the coarse matches, even when only a third of them are right, warp the
+desired image by it into the current image's frame, and match again. The second matching sees
+a near pair; its matches are mapped back into the desired image's own coordinates.
+
+Coordinates are patch units of the network's grid (the image spans [0, W16] x [0, H16], pixel
+centres at half-pixels, as the ground-truth matches); a map ``H`` [3, 3] sends a point of the
+aligned image (which is in the current image's frame) to the desired image: the aligned image is
+``A(p) = desired(H p)``.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+ALIGN_KINDS = ("similarity", "homography")
+"""The global maps an alignment pass may fit, in order: the first pass fits a similarity (two
+points a sample: robust when few coarse matches are right), later ones a homography."""
+
+
+def turn_map(k: int, grid: tuple[int, int]) -> torch.Tensor:
+    """[3, 3] the map H of ``torch.rot90(desired, k, dims=(-2, -1))``: that image at p is the
+    desired one at H p (a square grid of side n; patch units). rot90 by one turn sends array
+    row r, column c to row n - 1 - c, column r, so its point (x, y) shows desired (n - y, x)."""
+    n = float(grid[0])
+    if grid[0] != grid[1]:
+        raise ValueError(f"a quarter turn needs a square patch grid, got {grid[0]} x {grid[1]}")
+    one = torch.tensor([[0.0, -1.0, n], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    H = torch.eye(3, dtype=torch.float64)
+    for _ in range(k % 4):
+        H = H @ one
+    return H
+
+
+def map_points(H: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+    """Points ``xy`` [B, N, 2] mapped by per-pair maps ``H`` [B, 3, 3] (float32 out; a point
+    sent to infinity becomes NaN)."""
+    H = H.to(xy.device, torch.float64)
+    p = torch.cat([xy.double(), torch.ones_like(xy[..., :1], dtype=torch.float64)], dim=-1) @ H.transpose(1, 2)
+    z = p[..., 2:3]
+    out = p[..., :2] / torch.where(z.abs() > 1e-12, z, torch.full_like(z, float("nan")))
+    return out.float()
+
+
+def warp_to_current(img: torch.Tensor, H: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+    """The aligned image A(p) = img(H p): ``img`` [B, 3, Hpx, Wpx] (float, any normalisation),
+    ``H`` [B, 3, 3] in patch units; bilinear, zeros outside ``img``. -> [B, 3, Hpx, Wpx]."""
+    B, _, Hp, Wp = img.shape
+    ys = (torch.arange(Hp, dtype=torch.float64) + 0.5) * grid[0] / Hp
+    xs = (torch.arange(Wp, dtype=torch.float64) + 0.5) * grid[1] / Wp
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    pts = torch.stack([gx, gy], dim=-1).view(1, Hp * Wp, 2).expand(B, -1, -1)
+    q = map_points(H, pts.float()).double()  # desired patch units
+    q = torch.nan_to_num(q, nan=-1e6)
+    g = torch.stack([2 * q[..., 0] / grid[1] - 1, 2 * q[..., 1] / grid[0] - 1], dim=-1)
+    return F.grid_sample(img.float(), g.view(B, Hp, Wp, 2).to(img.device, torch.float32), mode="bilinear",
+                         padding_mode="zeros", align_corners=False)
+
+
+def robust_map(src: np.ndarray, dst: np.ndarray, kind: str, threshold: float) -> tuple[np.ndarray | None, int]:
+    """RANSAC fit of ``dst ~ H src`` (points [N, 2], patch units; NaN rows left out) with OpenCV
+    (a deterministic sampler): ``kind`` "similarity" (rotation, zoom, translation) or
+    "homography"; ``threshold`` the inlier distance in patch units. -> (H [3, 3] or None when
+    there are too few points or no fit, number of inliers)."""
+    ok = np.isfinite(dst).all(axis=1) & np.isfinite(src).all(axis=1)
+    s, d = src[ok].astype(np.float32), dst[ok].astype(np.float32)
+    need = 2 if kind == "similarity" else 4
+    if len(s) < need + 1:
+        return None, 0
+    if kind == "similarity":
+        M, inliers = cv2.estimateAffinePartial2D(s, d, method=cv2.RANSAC, ransacReprojThreshold=threshold,
+                                                 maxIters=2000, confidence=0.999, refineIters=10)
+        H = None if M is None else np.vstack([M.astype(np.float64), [0.0, 0.0, 1.0]])
+    elif kind == "homography":
+        H, inliers = cv2.findHomography(s, d, cv2.RANSAC, threshold, maxIters=2000, confidence=0.999)
+    else:
+        raise ValueError(f"unknown alignment kind {kind!r} (one of {ALIGN_KINDS})")
+    if H is None or inliers is None or not np.isfinite(H).all() or abs(np.linalg.det(H)) < 1e-6:
+        return None, 0
+    return H.astype(np.float64), int(inliers.sum())
