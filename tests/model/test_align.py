@@ -1,0 +1,136 @@
+"""model.align_passes (cnstrain.model.align): the maps of quarter turns are the exact pixel
+rotations, RANSAC recovers known maps through outliers, the truth is carried into the aligned
+frame and back consistently, and the aligned network is equivariant to turns of the desired
+image."""
+
+import numpy as np
+import pytest
+import torch
+
+from cnstrain.losses import aligned_truth, in_window, matching_loss
+from cnstrain.model import CNSNet, ModelConfig
+from cnstrain.model.align import map_points, robust_map, turn_map, warp_to_current
+from cnstrain.model.refine import argmax_centres
+from cnstrain.model.rope import patch_positions
+
+
+@pytest.mark.parametrize("k", [0, 1, 2, 3])
+def test_the_map_of_a_quarter_turn_warps_to_the_exact_pixel_rotation(k):
+    img = torch.rand(2, 3, 32, 32)
+    H = turn_map(k, (4, 4)).expand(2, 3, 3)
+    assert torch.equal(warp_to_current(img, H, (4, 4)), torch.rot90(img, k, dims=(-2, -1)))
+    # and points: what the turned image shows at p is the desired image's H p
+    p = patch_positions(4, 4)[None]
+    q = map_points(H[:1], p)[0]
+    turned = torch.rot90(torch.arange(16.0).view(4, 4), k)  # desired patch index at each turned patch
+    own = (q[:, 1] - 0.5) * 4 + (q[:, 0] - 0.5)
+    assert torch.allclose(own, turned.flatten())
+
+
+def test_warp_follows_a_general_map_and_leaves_zeros_outside():
+    """A(p) = img(H p) for a translation by whole pixels: the shifted image, zeros where it left."""
+    img = torch.rand(1, 3, 16, 16) + 1.0
+    H = torch.tensor([[[1.0, 0.0, 0.25], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]]])  # +1 and -2 px (4 px a patch)
+    out = warp_to_current(img, H, (4, 4))  # out[r, c] = img[r - 2, c + 1]
+    assert torch.allclose(out[..., 2:, :15], img[..., :14, 1:], atol=1e-6)
+    assert torch.equal(out[..., :2, :], torch.zeros_like(out[..., :2, :]))
+    assert torch.equal(out[..., 15], torch.zeros_like(out[..., 15]))
+
+
+@pytest.mark.parametrize("kind", ["similarity", "homography"])
+def test_robust_map_recovers_a_known_map_through_sixty_percent_outliers(kind):
+    rng = np.random.default_rng(0)
+    src = patch_positions(8, 8).double().numpy()
+    a = np.radians(130.0)
+    H = np.array([[1.2 * np.cos(a), -1.2 * np.sin(a), 5.0], [1.2 * np.sin(a), 1.2 * np.cos(a), 3.0], [0.0, 0.0, 1.0]])
+    if kind == "homography":
+        H[2, :2] = [0.02, -0.015]
+    q = np.c_[src, np.ones(64)] @ H.T
+    dst = q[:, :2] / q[:, 2:]
+    bad = rng.permutation(64)[:38]
+    dst[bad] = rng.uniform(0, 8, (38, 2))
+    dst[bad[:3]] = np.nan
+    got, inliers = robust_map(src, dst, kind, 0.5)
+    assert inliers >= 26
+    q = np.c_[src, np.ones(64)] @ got.T
+    assert np.abs(q[:, :2] / q[:, 2:] - np.c_[src, np.ones(64)] @ H.T[:, :2] / (np.c_[src, np.ones(64)] @ H.T[:, 2:])).max() < 1e-3
+    assert robust_map(src[:2], dst[:2], kind, 0.5) == (None, 0)
+    with pytest.raises(ValueError, match="unknown alignment kind"):
+        robust_map(src, dst, "affine", 0.5)
+
+
+def small(**kw):
+    return ModelConfig(image_size=64, width=32, depth=1, heads=2, matching_layers=("self", "cross"), anchors=4,
+                       fine_width=8, controller_width=32, controller_depth=1, refine=True, refine_width=8,
+                       refine_crop=16, controller_head="error", **kw)
+
+
+def test_the_truth_in_the_aligned_frame_is_the_current_patch_grid_when_the_turn_undoes_the_pair():
+    """desired = current turned by a quarter turn: the true match of each current patch is its
+    turned position; mapped by the inverse of the turn that undoes it, it is the patch itself."""
+    from cnstrain.model.network import ServoOutput
+
+    grid = (4, 4)
+    p = patch_positions(*grid)
+    # desired = rot90(current, 1): current point x shows at H^-1 x, H the one-turn map
+    truth = map_points(torch.linalg.inv(turn_map(1, grid)).float()[None], p[None])
+    # the aligned image is desired(H p) = rot90(desired, 3) = current: the truth is the grid itself
+    out = ServoOutput(torch.zeros(1), torch.zeros(1, 6), torch.zeros(1, 16, 16), torch.zeros(1, 16), grid,
+                      align_map=turn_map(3, grid).float()[None])
+    assert torch.allclose(aligned_truth(out, truth)[0], p, atol=1e-5)
+    # a point mapped outside the aligned image is not seen there
+    far = truth.clone()
+    far[0, 0] = torch.tensor([-3.0, 1.0])
+    assert torch.isnan(aligned_truth(out, far)[0, 0]).all()
+
+
+def test_aligned_network_is_equivariant_to_quarter_turns_of_the_desired_image_and_consistent():
+    """With the search (margin 0) and an alignment pass the network sees the same candidates
+    whether or not the desired image was turned first: the same aligned S (in the current
+    frame), refined matches mapped by the turn; coarse_xy is the argmax mapped by align_map, and
+    the matching loss is the cross-entropy of the aligned S against the truth carried into the
+    aligned frame."""
+    torch.manual_seed(0)
+    net = CNSNet(small(rotation_search=True, turn_margin=0.0, align_passes=1)).eval()
+    torch.nn.init.normal_(net.refiner.net[-1].weight, std=0.1)
+    cur = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8)
+    des = torch.roll(cur, shifts=(5, -3), dims=(-2, -1))
+    turned = torch.rot90(des, 1, dims=(-2, -1))  # (x, y) -> (y, 4 - x) in patch units
+    with torch.no_grad():
+        a, b = net(cur, des), net(cur, turned)
+    assert a.align_map is not None and a.coarse_xy is not None
+    assert torch.allclose(a.log_scores, b.log_scores, atol=1e-4)
+    want = torch.stack([a.refined_xy[..., 1], 4 - a.refined_xy[..., 0]], dim=-1)
+    assert torch.allclose(b.refined_xy, want, atol=1e-3)
+    assert torch.allclose(a.coarse_xy, map_points(a.align_map, argmax_centres(a.log_scores, a.grid)), atol=1e-6)
+    # the loss in the aligned frame, computed by hand
+    truth = patch_positions(4, 4).expand(2, -1, -1) + 0.3
+    inv = torch.linalg.inv(a.align_map.double())
+    t = map_points(inv, truth)
+    cell = (t[..., 1].floor().clamp(0, 3) * 4 + t[..., 0].floor().clamp(0, 3)).long()
+    inside = ((t >= 0) & (t <= 4)).all(-1)
+    ce = -a.log_scores.gather(-1, cell.unsqueeze(-1)).squeeze(-1)
+    assert float(matching_loss(a, truth)) == pytest.approx(float(ce[inside].mean()), abs=1e-5)
+    assert torch.equal(in_window(a, truth), ((a.coarse_xy - truth).abs() <= 1.0).all(-1))
+
+
+def test_a_prior_map_replaces_the_search_and_config_refusals():
+    torch.manual_seed(0)
+    net = CNSNet(small(rotation_search=True, align_passes=1)).eval()
+    cur = torch.randint(0, 256, (1, 3, 64, 64), dtype=torch.uint8)
+    des = torch.rot90(cur, 2, dims=(-2, -1))
+    with torch.no_grad():
+        # from the turn that undoes the pair the first matching is of the current image with itself,
+        # as it is from the identity on the pair (current, current): the same aligned images after
+        a = net(cur, des, prior_map=turn_map(2, (4, 4)).float()[None])
+        b = net(cur, cur, prior_map=torch.eye(3)[None])
+    assert torch.allclose(a.log_scores, b.log_scores, atol=1e-4)
+    assert torch.allclose(a.align_map.double(), turn_map(2, (4, 4)) @ b.align_map[0].double(), atol=1e-3)
+    with pytest.raises(ValueError, match="align_passes needs refine"):
+        ModelConfig(align_passes=1)
+    with pytest.raises(ValueError, match="align_passes must be an integer"):
+        small(align_passes=-1)
+    with pytest.raises(ValueError, match="turn_margin"):
+        small(turn_margin=-0.1)
+    with pytest.raises(ValueError, match="align_threshold"):
+        small(align_passes=1, align_threshold=0)
