@@ -28,6 +28,22 @@ def mean_std(values) -> dict:
     return {"mean": float(v.mean()), "std": float(v.std()), "n": int(v.size)}
 
 
+INITIAL_RE_BINS_DEG = (0.0, 45.0, 90.0, 135.0, 180.0)
+"""Edges of the initial rotation error bins of ``success_by_initial_re``."""
+
+
+def success_by_initial_re(records: list[dict]) -> list[dict]:
+    """Successes by the episodes' initial rotation error: [{"lo", "hi", "successes",
+    "episodes"}] over INITIAL_RE_BINS_DEG (the last bin includes 180)."""
+    edges, rows = INITIAL_RE_BINS_DEG, []
+    for k, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+        last = k == len(edges) - 2
+        inside = [r for r in records if "initial_re_deg" in r
+                  and lo <= r["initial_re_deg"] and (r["initial_re_deg"] <= hi if last else r["initial_re_deg"] < hi)]
+        rows.append({"lo": lo, "hi": hi, "successes": sum(1 for r in inside if r["success"]), "episodes": len(inside)})
+    return rows
+
+
 def summarise(records: list[dict]) -> dict:
     """The summary of per-episode records (see :meth:`EpisodeResult.record`)."""
     n = len(records)
@@ -54,4 +70,6 @@ def summarise(records: list[dict]) -> dict:
         "out_of_view_steps": sum(r.get("out_of_view_steps", 0) for r in records),
         "episodes_out_of_view": sum(1 for r in records if r.get("out_of_view_steps", 0) > 0),
         "stop_reasons": dict(sorted(reasons.items())),
+        "below_ground": reasons.get("below_ground", 0),
+        "success_by_initial_re": success_by_initial_re(records),
     }

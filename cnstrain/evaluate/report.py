@@ -10,7 +10,7 @@ import numpy as np
 from cnsdata.errors import UserError
 
 from .loop import EpisodeResult
-from .metrics import summarise
+from .metrics import success_by_initial_re, summarise
 
 RESULTS_VERSION = 1
 
@@ -38,15 +38,16 @@ def build_results(label: str, policy: str, bench, results: list[EpisodeResult], 
             "summary": summarise(records), "episodes": records}
 
 
-TABLE_HEADER = ("| Configuration | SR | TE (mm) | RE (deg) | TE all (mm) | RE all (deg) | steps | FPS |\n"
-                "|---|---|---|---|---|---|---|---|\n")
+TABLE_HEADER = ("| Configuration | SR | TE (mm) | RE (deg) | TE all (mm) | RE all (deg) | steps | below ground | FPS |\n"
+                "|---|---|---|---|---|---|---|---|---|\n")
 
 
 def table_row(res: dict, label: str | None = None) -> str:
     s = res["summary"]
     fps = "-" if s["fps"] is None else f"{s['fps']:.0f}"
     return (f"| {label or res['label']} | {sr_text(s)} | {pm(s['te_mm']['success'])} | {pm(s['re_deg']['success'])} "
-            f"| {pm(s['te_mm']['all'], 1)} | {pm(s['re_deg']['all'], 2)} | {pm(s['steps']['success'], 0)} | {fps} |\n")
+            f"| {pm(s['te_mm']['all'], 1)} | {pm(s['re_deg']['all'], 2)} | {pm(s['steps']['success'], 0)} "
+            f"| {s['stop_reasons'].get('below_ground', 0)} | {fps} |\n")
 
 
 def results_markdown(res: dict) -> str:
@@ -60,6 +61,9 @@ def results_markdown(res: dict) -> str:
              f"\nStop reasons: {', '.join(f'{k} {v}' for k, v in s['stop_reasons'].items())}; "
              f"steps without an estimate: {s['failed_steps']} of {s['policy_calls']}; "
              f"steps with the scene centre out of view: {s.get('out_of_view_steps', 0)}.\n\n",
+             "Successes by initial rotation error: "
+             + ", ".join(f"{b['lo']:.0f}-{b['hi']:.0f} deg {b['successes']}/{b['episodes']}"
+                         for b in success_by_initial_re(res["episodes"])) + ".\n\n",
              "| episode | success | stop | steps | TE (mm) | RE (deg) | initial TE (mm) | initial RE (deg) | d* (m) |\n",
              "|---|---|---|---|---|---|---|---|---|\n"]
     for r in res["episodes"]:

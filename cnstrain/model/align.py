@@ -86,3 +86,17 @@ def robust_map(src: np.ndarray, dst: np.ndarray, kind: str, threshold: float) ->
     if H is None or inliers is None or not np.isfinite(H).all() or abs(np.linalg.det(H)) < 1e-6:
         return None, 0
     return H.astype(np.float64), int(inliers.sum())
+
+
+def turn_of(H: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+    """[B] the quarter turn (0-3) nearest to the in-plane rotation of maps ``H`` [B, 3, 3] at
+    the image centre (their Jacobian there, its rotation part): where a closed loop restarts
+    the next step's alignment (``CNSNet.forward(..., turns=)``), as the turn of
+    :func:`turn_map` of k is k."""
+    H = H.double()
+    c = torch.tensor([grid[1] / 2.0, grid[0] / 2.0, 1.0], dtype=torch.float64)
+    q = H @ c  # [B, 3]
+    w = q[:, 2:3]
+    J = (H[:, :2, :2] - q[:, :2, None] * H[:, 2:3, :2] / w[..., None]) / w[..., None]  # d(Hp)/dp at c
+    angle = torch.atan2(J[:, 1, 0] - J[:, 0, 1], J[:, 0, 0] + J[:, 1, 1])
+    return torch.remainder(torch.round(angle / (torch.pi / 2)), 4).long()

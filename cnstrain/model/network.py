@@ -123,7 +123,7 @@ class CNSNet(nn.Module):
         return xy.T.reshape(1, 2, *grid)
 
     def forward(self, current: torch.Tensor, desired: torch.Tensor, match_xy: torch.Tensor | None = None,
-                teacher: float = 0.0, prior_map: torch.Tensor | None = None) -> ServoOutput:
+                teacher: float = 0.0, turns: torch.Tensor | None = None) -> ServoOutput:
         """current, desired: uint8 RGB [B, 3, H, W], H and W multiples of the patch;
         ``match_xy`` [B, N16, 2]: the ground-truth matches, read when
         ``config.matches_from == "truth"`` (then required) or ``teacher`` > 0.
@@ -159,19 +159,20 @@ class CNSNet(nn.Module):
             log_S = None
             ctrl_xy, ctrl_w = match_xy.to(x.device), confidence
         else:
-            # (1) coarse features, both images in one batch.
-            feats = self.backbone(x)  # [2B, N, C]
-            # (2) make them distinctive.
-            f_cur, f_des = self.matcher(feats[:B], feats[B:], grid)  # [B, N, C] each
-            # (3) probabilistic matching (fp32).
-            S, confidence, log_S = score_matrix(f_cur, f_des, self.config.temperature, return_log=True)  # [B, N, N], [B, N]
             des_seen = x[B:]  # the desired image S is over
             if self.config.align_passes:
-                S, confidence, log_S, f_cur, H, des_seen = self._align(feats, x[B:], grid, S, confidence, log_S, f_cur,
-                                                                       prior_map)
+                # (1-3) on the desired image aligned to the current one (wide viewpoint changes).
+                S, confidence, log_S, f_cur, H, des_seen = self._align(x, grid, turns)
                 coarse_xy = map_points(H, argmax_centres(S, grid))
-            elif self.config.rotation_search:
-                S, confidence, log_S, f_cur = self._quarter_turn_search(feats, x[B:], grid, S, confidence, log_S, f_cur)
+            else:
+                # (1) coarse features, both images in one batch.
+                feats = self.backbone(x)  # [2B, N, C]
+                # (2) make them distinctive.
+                f_cur, f_des = self.matcher(feats[:B], feats[B:], grid)  # [B, N, C] each
+                # (3) probabilistic matching (fp32).
+                S, confidence, log_S = score_matrix(f_cur, f_des, self.config.temperature, return_log=True)  # [B, N, N], [B, N]
+                if self.config.rotation_search:
+                    S, confidence, log_S, f_cur = self._quarter_turn_search(feats, x[B:], grid, S, confidence, log_S, f_cur)
             if self.config.refine:
                 # (3b) sub-patch refinement and visibility; the controller reads those.
                 refined, hidden = self.refiner(x[:B], des_seen, local_expectation(S, grid), grid, return_hidden=True,
@@ -257,41 +258,56 @@ class CNSNet(nn.Module):
     def _coarse(self, feats_cur, des_img, grid):
         """Steps (1)-(3) against another desired image (normalised [B, 3, H, W]): (S, confidence,
         log S, current features)."""
-        g_cur, g_des = self.matcher(feats_cur, self.backbone(des_img), grid)
+        return self._coarse_from(feats_cur, self.backbone(des_img), grid)
+
+    def _coarse_from(self, feats_cur, feats_des, grid):
+        """Steps (2)-(3) from backbone features [B, N, C] of both images: (S, confidence, log S,
+        current features)."""
+        g_cur, g_des = self.matcher(feats_cur, feats_des, grid)
         S, c, log_S = score_matrix(g_cur, g_des, self.config.temperature, return_log=True)
         return S, c, log_S, g_cur
 
-    def _align(self, feats, des, grid, S, confidence, log_S, f_cur, prior_map=None):
-        """``model.align_passes``: the coarse matching redone on the desired image aligned to the
-        current one (cnstrain.model.align). Start: ``prior_map`` if given, else the most confident
-        quarter turn (``rotation_search``, TURN_MARGIN over the given orientation) or the
-        desired image as given. Each pass fits a map to the coarse matches so far (their 3 x 3
-        expectations, mapped into the desired image) by RANSAC, a similarity on the first pass
-        from a turn and homographies after, warps the desired image by it and matches again; a
-        pair whose fit fails keeps what it had. -> (S, confidence, log S, current features, H
-        [B, 3, 3], the aligned desired image [B, 3, H, W]), S over the aligned image's patches."""
-        B, dev = des.shape[0], des.device
-        H = torch.eye(3, dtype=torch.float64).repeat(B, 1, 1)
-        seen = des
-        if prior_map is not None:
-            H = prior_map.detach().to(torch.float64).cpu().clone()
-            seen = warp_to_current(des, H, grid)
-            S, confidence, log_S, f_cur = self._coarse(feats[:B], seen, grid)
+    def _align(self, x, grid, turns=None):
+        """``model.align_passes``: steps (1)-(3) on the desired image aligned to the current one
+        (cnstrain.model.align), ``x`` [2B, 3, H, W] the normalised current then desired images.
+        Start: the quarter turns ``turns`` [B] if given, else with ``rotation_search`` the most
+        confident of the four (TURN_MARGIN over the given orientation), else the desired image
+        as given. Each pass fits a map to the coarse matches so far (their 3 x 3 expectations,
+        mapped into the desired image) by RANSAC, a similarity on the first pass and homographies
+        after, warps the desired image by it and matches again; a pair whose fit fails keeps what
+        it had. -> (S, confidence, log S, current features, H [B, 3, 3], the aligned desired
+        image [B, 3, H, W]), S over the aligned image's patches."""
+        B, dev = x.shape[0] // 2, x.device
+        des = x[B:]
+        if turns is not None:
+            pick = [int(k) % 4 for k in turns.tolist()]
+            seen = torch.stack([torch.rot90(des[b], k, dims=(-2, -1)) for b, k in enumerate(pick)])
+            feats = self.backbone(torch.cat([x[:B], seen]))
+            S, confidence, log_S, f_cur = self._coarse_from(feats[:B], feats[B:], grid)
         elif self.config.rotation_search:
-            cands = [(S, confidence, log_S, f_cur)]
-            for k in (1, 2, 3):
-                cands.append(self._coarse(feats[:B], torch.rot90(des, k, dims=(-2, -1)), grid))
+            # the four orientations in one batch (one backbone and one matcher call)
+            turned = torch.cat([des] + [torch.rot90(des, k, dims=(-2, -1)) for k in (1, 2, 3)])
+            feats = self.backbone(torch.cat([x[:B], turned]))
+            parts = self._coarse_from(feats[:B].repeat(4, 1, 1), feats[B:], grid)
+            cands = [tuple(t[i * B:(i + 1) * B] for t in parts) for i in range(4)]
             score = torch.stack([c.mean(dim=-1) for _, c, _, _ in cands], dim=1)  # [B, 4]
             other = score[:, 1:].argmax(dim=1) + 1
             keep = score.gather(1, other[:, None]).squeeze(1) <= (1.0 + self.TURN_MARGIN) * score[:, 0]
-            pick = torch.where(keep, torch.zeros_like(other), other)  # [B]
+            chosen = torch.where(keep, torch.zeros_like(other), other)  # [B]
             rows = torch.arange(B, device=dev)
-            S, confidence, log_S, f_cur = (torch.stack(parts, dim=1)[rows, pick] for parts in zip(*cands))
-            H = torch.stack([turn_map(int(k), grid) for k in pick.tolist()])
-            seen = torch.stack([torch.rot90(des[b], int(k), dims=(-2, -1)) for b, k in enumerate(pick.tolist())])
+            S, confidence, log_S, f_cur = (torch.stack(t, dim=1)[rows, chosen] for t in zip(*cands))
+            pick = chosen.tolist()
+            seen = torch.stack([torch.rot90(des[b], k, dims=(-2, -1)) for b, k in enumerate(pick)])
+        else:
+            pick = [0] * B
+            seen = des
+            feats = self.backbone(x)
+            S, confidence, log_S, f_cur = self._coarse_from(feats[:B], feats[B:], grid)
+        H = torch.stack([turn_map(k, grid) for k in pick])
+        feats_cur = feats[:B]
         src = patch_positions(*grid).double().numpy()
         for p in range(self.config.align_passes):
-            kind = "similarity" if p == 0 and prior_map is None else "homography"
+            kind = "similarity" if p == 0 else "homography"
             dst = map_points(H, local_expectation(S, grid)).double().cpu().numpy()  # [B, N, 2] desired
             fits = [robust_map(src, dst[b], kind, self.config.align_threshold)[0] for b in range(B)]
             ok = [b for b in range(B) if fits[b] is not None]
@@ -300,7 +316,7 @@ class CNSNet(nn.Module):
             idx = torch.tensor(ok, device=dev)
             H_new = torch.from_numpy(np.stack([fits[b] for b in ok]))
             seen_new = warp_to_current(des[idx], H_new, grid)
-            S_n, c_n, log_n, f_n = self._coarse(feats[:B][idx], seen_new, grid)
+            S_n, c_n, log_n, f_n = self._coarse(feats_cur[idx], seen_new, grid)
             S, confidence, log_S, f_cur, seen = (t.index_copy(0, idx, n) for t, n in
                                                  ((S, S_n), (confidence, c_n), (log_S, log_n), (f_cur, f_n), (seen, seen_new)))
             H[idx.cpu()] = H_new

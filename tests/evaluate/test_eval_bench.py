@@ -85,6 +85,17 @@ def test_summary_statistics():
     assert s["te_mm"]["success"] == {"mean": 2.0, "std": 1.0, "n": 2}
     assert s["re_deg"]["all"]["mean"] == pytest.approx((0.1 + 0.3 + 90.0) / 3)
     assert s["fps"] == pytest.approx(900 / 0.3)
+    assert s["below_ground"] == 0
+
+
+def test_summary_counts_below_ground_and_bins_successes_by_initial_rotation():
+    recs = [dict(success=ok, te_mm=1.0, re_deg=1.0, steps=10, act_seconds=0.1, failed_steps=0, stop_reason=why,
+                 initial_re_deg=re0)
+            for ok, why, re0 in [(True, "converged", 10.0), (False, "below_ground", 100.0), (True, "max_steps", 95.0),
+                                 (False, "below_ground", 180.0), (True, "converged", 45.0)]]
+    s = summarise(recs)
+    assert s["below_ground"] == 2 and s["stop_reasons"]["below_ground"] == 2
+    assert [(b["successes"], b["episodes"]) for b in s["success_by_initial_re"]] == [(1, 1), (1, 1), (1, 2), (0, 1)]
 
 
 @pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "recipes" / "bench").glob("*.toml")

@@ -114,16 +114,27 @@ def test_aligned_network_is_equivariant_to_quarter_turns_of_the_desired_image_an
     assert torch.equal(in_window(a, truth), ((a.coarse_xy - truth).abs() <= 1.0).all(-1))
 
 
-def test_a_prior_map_replaces_the_search_and_config_refusals():
+def test_turn_of_a_map_is_the_nearest_quarter_turn():
+    from cnstrain.model.align import turn_of
+
+    for k in range(4):
+        assert int(turn_of(turn_map(k, (8, 8))[None], (8, 8))[0]) == k
+    a = np.radians(100.0)  # a similarity turned by 100 deg and zoomed, then made projective: one turn
+    H = torch.tensor([[[1.3 * np.cos(a), -1.3 * np.sin(a), 2.0], [1.3 * np.sin(a), 1.3 * np.cos(a), 1.0],
+                       [0.01, -0.02, 1.0]]])
+    assert int(turn_of(H, (8, 8))[0]) == 1 and int(turn_of(torch.linalg.inv(H), (8, 8))[0]) == 3
+
+
+def test_given_turns_replace_the_search_and_config_refusals():
     torch.manual_seed(0)
     net = CNSNet(small(rotation_search=True, align_passes=1)).eval()
     cur = torch.randint(0, 256, (1, 3, 64, 64), dtype=torch.uint8)
     des = torch.rot90(cur, 2, dims=(-2, -1))
     with torch.no_grad():
         # from the turn that undoes the pair the first matching is of the current image with itself,
-        # as it is from the identity on the pair (current, current): the same aligned images after
-        a = net(cur, des, prior_map=turn_map(2, (4, 4)).float()[None])
-        b = net(cur, cur, prior_map=torch.eye(3)[None])
+        # as it is without a turn on the pair (current, current): the same aligned images after
+        a = net(cur, des, turns=torch.tensor([2]))
+        b = net(cur, cur, turns=torch.tensor([0]))
     assert torch.allclose(a.log_scores, b.log_scores, atol=1e-4)
     assert torch.allclose(a.align_map.double(), turn_map(2, (4, 4)) @ b.align_map[0].double(), atol=1e-3)
     with pytest.raises(ValueError, match="align_passes needs refine"):
