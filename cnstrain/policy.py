@@ -96,16 +96,26 @@ class NeuralPolicy:
     ``arrive``: command zero once the network's predicted normalised speed sigma(l) (its
     estimate of the unit-world distance to the goal, |v*|) is below this: the policy judges
     itself arrived and holds still, so the loop's stop rule can end the episode (0: off).
+    ``search_every``: with a model that aligns the pair (``model.align_passes``), how often (in
+    steps) the quarter turns are searched again; in between, each step starts its alignment from
+    the turn nearest the previous step's map (the relative rotation changes little in one step),
+    which costs one coarse pass instead of four (1: search every step).
     """
 
     def __init__(self, model: CNSNet, hybrid: bool = True, focal_aware: bool = True,
-                 device: str | torch.device = "cpu", amp: bool = False, name: str = "cnsv2", arrive: float = 0.0):
+                 device: str | torch.device = "cpu", amp: bool = False, name: str = "cnsv2", arrive: float = 0.0,
+                 search_every: int = 10):
         self.model = model.to(device).eval()
         self.device = torch.device(device)
         self.hybrid, self.focal_aware, self.amp, self.name = hybrid, focal_aware, amp, name
         if not 0.0 <= arrive < 10.0:
             raise ValueError(f"arrive must be in [0, 10), got {arrive}")
         self.arrive = float(arrive)
+        if search_every < 1:
+            raise ValueError(f"search_every must be >= 1, got {search_every}")
+        self.search_every = int(search_every)
+        self._turns: torch.Tensor | None = None  # the quarter turn the next step starts from
+        self._step = 0
         self.size = model.config.image_size
         self.patch = model.config.patch
         self.last: StepInfo | None = None
@@ -135,9 +145,11 @@ class NeuralPolicy:
         return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None].to(self.device)
 
     def reset(self, obs: Observation) -> None:
-        """Nothing is cached across steps (the desired image is resized again each step: it is
-        cheap next to the network), so one policy object serves any sequence of episodes."""
+        """Forget the previous episode: its last step and, for an aligning model, the quarter
+        turn it tracked (the desired image is resized again each step: it is cheap next to the
+        network), so one policy object serves any sequence of episodes."""
         self.last = None
+        self._turns, self._step = None, 0
 
     def _autocast(self):
         if self.amp:
@@ -159,8 +171,16 @@ class NeuralPolicy:
     def act(self, obs: Observation) -> np.ndarray:
         cur, des = self._tensor(obs.current_rgb), self._tensor(obs.desired_rgb)
         match_xy = self._true_matches(obs) if self.needs_depth else None
+        kwargs = {}
+        if self.model.config.align_passes and self._turns is not None and self._step % self.search_every:
+            kwargs["turns"] = self._turns
         with torch.inference_mode(), self._autocast():
-            out = self.model(cur, des, match_xy)
+            out = self.model(cur, des, match_xy, **kwargs)
+        self._step += 1
+        if out.align_map is not None:
+            from .model.align import turn_of
+
+            self._turns = turn_of(out.align_map, out.grid)
         v_norm = out.velocity()[0].double().cpu().numpy()
         K_can = Intrinsics.canonical(self.size)
         v_real = denormalize_velocity(v_norm, obs.K, obs.d_star, K_canonical=K_can, focal_aware=self.focal_aware)
