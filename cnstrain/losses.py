@@ -122,3 +122,14 @@ def refine_errors(pred: ServoOutput, match_xy: torch.Tensor) -> torch.Tensor:
     """End-point errors (desired patch units) of the refined matches at the patches in reach, 1-D."""
     ok = in_window(pred, match_xy)
     return (pred.refined_xy.float() - torch.nan_to_num(match_xy.float(), nan=0.0)).norm(dim=-1)[ok]
+
+
+def turn_loss(pred: ServoOutput, label: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy of the learned quarter-turn scores ``pred.turn_logits`` [B, 4] against the
+    soft targets of the pairs' true in-plane rotations (:func:`cnstrain.model.align.turn_targets`),
+    batch mean, fp32."""
+    from .model.align import turn_targets
+
+    with torch.autocast(device_type=label.device.type, enabled=False):
+        q = turn_targets(label.float()).to(pred.turn_logits.device)
+        return -(q * torch.log_softmax(pred.turn_logits.float(), dim=-1)).sum(dim=-1).mean()

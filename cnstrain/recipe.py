@@ -91,13 +91,17 @@ class LossConfig:
     certainty: float = optional_key(0.0)
     """Binary cross-entropy of each refined match's certainty against "within the refiner's
     reach of the truth" (``model.match_certainty``)."""
+    turn: float = optional_key(0.0)
+    """Cross-entropy of the learned quarter-turn scores (``model.turn_head``) against soft
+    targets from the pair's true in-plane rotation (cnstrain.model.align.turn_targets); while
+    it trains, the search follows the true turn."""
 
     def __post_init__(self):
-        for name in ("norm", "direction", "matching", "refine", "visibility", "certainty"):
+        for name in ("norm", "direction", "matching", "refine", "visibility", "certainty", "turn"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1000.0:
                 raise ValueError(f"loss.{name} must be in [0, 1000], got {v}")
-        if self.norm + self.direction + self.matching + self.refine + self.visibility + self.certainty <= 0:
+        if self.norm + self.direction + self.matching + self.refine + self.visibility + self.certainty + self.turn <= 0:
             raise ValueError("loss: at least one weight must be positive")
 
 

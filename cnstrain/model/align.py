@@ -100,3 +100,36 @@ def turn_of(H: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
     J = (H[:, :2, :2] - q[:, :2, None] * H[:, 2:3, :2] / w[..., None]) / w[..., None]  # d(Hp)/dp at c
     angle = torch.atan2(J[:, 1, 0] - J[:, 0, 1], J[:, 0, 0] + J[:, 1, 1])
     return torch.remainder(torch.round(angle / (torch.pi / 2)), 4).long()
+
+
+TURN_SIGMA_DEG = 30.0
+"""Width of the soft quarter-turn targets (:func:`turn_targets`), degrees."""
+
+
+def label_roll(label: torch.Tensor) -> torch.Tensor:
+    """[B] the in-plane rotation (radians, in (-pi, pi]) of the relative pose behind normalised
+    PBVS labels ``label`` [B, 6] (omega = -theta u, gain 1: the rotation vector is -omega): the
+    twist about the optical axis of the swing-twist split (cnsdata.geometry.roll_and_tilt)."""
+    w = -label[:, 3:].double()
+    theta = w.norm(dim=-1)
+    half = theta / 2
+    k = torch.where(theta > 1e-12, torch.sin(half) / theta.clamp_min(1e-12), torch.full_like(theta, 0.5))
+    qz, qw = k * w[:, 2], torch.cos(half)
+    roll = 2 * torch.atan2(qz, qw)
+    return torch.remainder(roll + torch.pi, 2 * torch.pi) - torch.pi
+
+
+def turns_from_labels(label: torch.Tensor) -> torch.Tensor:
+    """[B] the quarter turn of the desired image that best undoes each pair's in-plane rotation
+    (the k whose :func:`turn_map` is nearest the relative roll): what the turn head learns."""
+    return torch.remainder(torch.round(label_roll(label) / (torch.pi / 2)), 4).long()
+
+
+def turn_targets(label: torch.Tensor, sigma_deg: float = TURN_SIGMA_DEG) -> torch.Tensor:
+    """[B, 4] soft targets over the quarter turns: a wrapped Gaussian in the angle between each
+    turn and the pair's roll (a pair rolled by 45 deg is as well served by two turns)."""
+    roll = label_roll(label)[:, None]
+    k = torch.arange(4, dtype=torch.float64, device=label.device)[None] * (torch.pi / 2)
+    d = torch.remainder(roll - k + torch.pi, 2 * torch.pi) - torch.pi
+    logits = -0.5 * (d / torch.deg2rad(torch.tensor(sigma_deg, dtype=torch.float64))) ** 2
+    return torch.softmax(logits, dim=-1).float()

@@ -146,6 +146,15 @@ class ModelConfig:
     desired image's own coordinates. For wide viewpoint changes: a matcher trained on near poses
     then sees a near pair (docs/model.md). One coarse pass more per alignment pass; 0: off."""
 
+    turn_head: bool = optional_key(False)
+    """With ``rotation_search`` and ``align_passes``: choose the quarter turn by a learned score
+    instead of the mean confidence: each candidate's current features after cross attention
+    with the turned desired image, and their confidence, through a small per-patch MLP,
+    averaged (trained by ``loss.turn`` against the pair's true in-plane rotation). On a
+    repetitive ground texture (stripes, checkerboards) every turn matches the texture alike and
+    only the few patches of the objects tell them apart; the mean confidence does not weigh
+    them (docs/results.md)."""
+
     align_threshold: float = optional_key(1.0)
     """``align_passes``: RANSAC's inlier distance, in patches."""
 
@@ -222,6 +231,10 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.align_passes must be an integer in [0, 4], got {self.align_passes!r}")
         if self.align_passes and not self.refine:
             raise ValueError("ModelConfig.align_passes needs refine = true (the refined matches are mapped back)")
+        if not isinstance(self.turn_head, bool):
+            raise ValueError(f"ModelConfig.turn_head must be true or false, got {self.turn_head!r}")
+        if self.turn_head and not (self.rotation_search and self.align_passes):
+            raise ValueError("ModelConfig.turn_head needs rotation_search = true and align_passes >= 1")
         if isinstance(self.align_threshold, bool) or not isinstance(self.align_threshold, (int, float)) or not self.align_threshold > 0:
             raise ValueError(f"ModelConfig.align_threshold must be a positive number of patches, got {self.align_threshold!r}")
         if not isinstance(self.match_certainty, bool):

@@ -56,6 +56,8 @@ class ServoOutput(NamedTuple):
     """[B, N_c, 2] the coarse matches (argmax centres) in desired patch units, where S does not
     index the desired image's own patches (``model.align_passes``: S is over the aligned image's);
     None: the argmax centres of ``log_scores`` / ``scores``."""
+    turn_logits: torch.Tensor | None = None
+    """[B, 4] (``model.turn_head``) the learned score of each quarter turn of the desired image."""
     align_map: torch.Tensor | None = None
     """[B, 3, 3] (``model.align_passes``) the map from the aligned image, in the current image's
     frame, to the desired image (patch units): what S and the refiner saw is desired(H p)."""
@@ -69,6 +71,27 @@ class ServoOutput(NamedTuple):
     def velocity(self) -> torch.Tensor:
         """[B, 6] normalised velocity sigma(l) dir / |dir|."""
         return velocity(self.log_norm, self.direction)
+
+
+class TurnHead(nn.Module):
+    """The learned score of a quarter turn (``model.turn_head``) from the current features
+    after cross attention with the turned desired image, f [M, N, C], and their dual-softmax
+    confidence c [M, N]: ``scale * mean_i c_i + mean_i mlp([f_i, c_i])``. It starts as the
+    mean-confidence rule (``scale`` 100: a difference of 0.01 in mean confidence is one unit of
+    logit; the MLP's last layer at zero), which the MLP then corrects: the patches that tell
+    the turns apart are few on a repetitive texture."""
+
+    def __init__(self, width: int, hidden: int = 64):
+        super().__init__()
+        self.scale = nn.Parameter(torch.tensor(100.0))
+        self.mlp = nn.Sequential(nn.Linear(width + 1, hidden), nn.GELU(), nn.Linear(hidden, 1))
+        nn.init.zeros_(self.mlp[-1].weight)
+        nn.init.zeros_(self.mlp[-1].bias)
+
+    def forward(self, f: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """-> [M] logits."""
+        f, c = f.float(), c.float()
+        return self.scale * c.mean(dim=-1) + self.mlp(torch.cat([f, c.unsqueeze(-1)], dim=-1)).squeeze(-1).mean(dim=-1)
 
 
 class CNSNet(nn.Module):
@@ -96,6 +119,8 @@ class CNSNet(nn.Module):
             if c.match_certainty:
                 h = FineMatcher.HIDDEN
                 self.certainty = nn.Sequential(nn.Linear(h, h), nn.GELU(), nn.Linear(h, 1))
+        if c.turn_head:
+            self.turn_head = TurnHead(c.width)
         self.fine = FineCNN(c.fine_width)
         self.fusion = Fusion(representation_channels(c.representation, c.anchors), c.fine_width, c.controller_width)
         self.controller = Controller(c.controller_width, c.controller_depth, c.heads, c.mlp_ratio, c.rope_theta,
@@ -148,7 +173,7 @@ class CNSNet(nn.Module):
             raise ValueError(f"image size {H} x {W} is not a multiple of the patch {p}")
         grid = (H // p, W // p)
         x = self.normalise(torch.cat([current, desired], dim=0))  # [2B, 3, H, W]
-        refined = vis_logit = cert_logit = polished = coarse_xy = H = None
+        refined = vis_logit = cert_logit = polished = coarse_xy = H = turn_logits = None
         ctrl_xy = ctrl_w = None  # the matches the "error" head reads: [B, N, 2] patch units, [B, N]
 
         if self.config.matches_from == "truth":
@@ -162,7 +187,7 @@ class CNSNet(nn.Module):
             des_seen = x[B:]  # the desired image S is over
             if self.config.align_passes:
                 # (1-3) on the desired image aligned to the current one (wide viewpoint changes).
-                S, confidence, log_S, f_cur, H, des_seen = self._align(x, grid, turns)
+                S, confidence, log_S, f_cur, H, des_seen, turn_logits = self._align(x, grid, turns)
                 coarse_xy = map_points(H, argmax_centres(S, grid))
             else:
                 # (1) coarse features, both images in one batch.
@@ -211,7 +236,7 @@ class CNSNet(nn.Module):
                 ctrl_xy, ctrl_w = local_expectation(S, grid), confidence
         log_norm, direction = self._control(x, grid, S, ctrl_xy, ctrl_w)
         return ServoOutput(log_norm, direction, S, confidence, grid, log_S, refined, vis_logit, cert_logit, polished,
-                           coarse_xy, H)
+                           coarse_xy, turn_logits, H)
 
     def _control(self, x, grid, S, ctrl_xy, ctrl_w):
         """Steps (4)-(6) on normalised images x [2B, 3, H, W] (current then desired) and the score
@@ -255,10 +280,15 @@ class CNSNet(nn.Module):
     def TURN_MARGIN(self, value: float) -> None:
         self.__dict__["_turn_margin"] = float(value)
 
-    def _coarse(self, feats_cur, des_img, grid):
-        """Steps (1)-(3) against another desired image (normalised [B, 3, H, W]): (S, confidence,
-        log S, current features)."""
-        return self._coarse_from(feats_cur, self.backbone(des_img), grid)
+    def _coarse(self, cur, des_img, grid, current_is_image: bool = False):
+        """Steps (1)-(3) against another desired image (normalised [B, 3, H, W]), from the
+        current image's backbone features [B, N, C] (or, with ``current_is_image``, the image
+        itself, both in one backbone call): (S, confidence, log S, current features)."""
+        if current_is_image:
+            B = cur.shape[0]
+            feats = self.backbone(torch.cat([cur, des_img]))
+            return self._coarse_from(feats[:B], feats[B:], grid)
+        return self._coarse_from(cur, self.backbone(des_img), grid)
 
     def _coarse_from(self, feats_cur, feats_des, grid):
         """Steps (2)-(3) from backbone features [B, N, C] of both images: (S, confidence, log S,
@@ -279,30 +309,35 @@ class CNSNet(nn.Module):
         image [B, 3, H, W]), S over the aligned image's patches."""
         B, dev = x.shape[0] // 2, x.device
         des = x[B:]
-        if turns is not None:
-            pick = [int(k) % 4 for k in turns.tolist()]
-            seen = torch.stack([torch.rot90(des[b], k, dims=(-2, -1)) for b, k in enumerate(pick)])
-            feats = self.backbone(torch.cat([x[:B], seen]))
-            S, confidence, log_S, f_cur = self._coarse_from(feats[:B], feats[B:], grid)
-        elif self.config.rotation_search:
+        turn_logits = None
+        search = self.config.rotation_search and (turns is None or (self.config.turn_head and self.training))
+        if search:
             # the four orientations in one batch (one backbone and one matcher call)
             turned = torch.cat([des] + [torch.rot90(des, k, dims=(-2, -1)) for k in (1, 2, 3)])
-            feats = self.backbone(torch.cat([x[:B], turned]))
-            parts = self._coarse_from(feats[:B].repeat(4, 1, 1), feats[B:], grid)
+            with torch.no_grad():
+                feats = self.backbone(torch.cat([x[:B], turned]))
+                parts = self._coarse_from(feats[:B].repeat(4, 1, 1), feats[B:], grid)
             cands = [tuple(t[i * B:(i + 1) * B] for t in parts) for i in range(4)]
             score = torch.stack([c.mean(dim=-1) for _, c, _, _ in cands], dim=1)  # [B, 4]
-            other = score[:, 1:].argmax(dim=1) + 1
-            keep = score.gather(1, other[:, None]).squeeze(1) <= (1.0 + self.TURN_MARGIN) * score[:, 0]
-            chosen = torch.where(keep, torch.zeros_like(other), other)  # [B]
+            if self.config.turn_head:  # a learned score of each turn; the margin does not apply
+                turn_logits = self.turn_head(parts[3], parts[1]).view(4, B).T  # [B, 4]
+                chosen = turn_logits.argmax(dim=1)
+            else:
+                other = score[:, 1:].argmax(dim=1) + 1
+                keep = score.gather(1, other[:, None]).squeeze(1) <= (1.0 + self.TURN_MARGIN) * score[:, 0]
+                chosen = torch.where(keep, torch.zeros_like(other), other)  # [B]
+            if turns is not None:  # training: the given (true) turns are followed, the head still learns
+                chosen = turns.to(dev).long() % 4
             rows = torch.arange(B, device=dev)
             S, confidence, log_S, f_cur = (torch.stack(t, dim=1)[rows, chosen] for t in zip(*cands))
             pick = chosen.tolist()
             seen = torch.stack([torch.rot90(des[b], k, dims=(-2, -1)) for b, k in enumerate(pick)])
         else:
-            pick = [0] * B
-            seen = des
-            feats = self.backbone(x)
-            S, confidence, log_S, f_cur = self._coarse_from(feats[:B], feats[B:], grid)
+            pick = [0] * B if turns is None else [int(k) % 4 for k in turns.tolist()]
+            seen = torch.stack([torch.rot90(des[b], k, dims=(-2, -1)) for b, k in enumerate(pick)])
+            with torch.no_grad():
+                feats = self.backbone(torch.cat([x[:B], seen]))
+                S, confidence, log_S, f_cur = self._coarse_from(feats[:B], feats[B:], grid)
         H = torch.stack([turn_map(k, grid) for k in pick])
         feats_cur = feats[:B]
         src = patch_positions(*grid).double().numpy()
@@ -315,12 +350,19 @@ class CNSNet(nn.Module):
                 break
             idx = torch.tensor(ok, device=dev)
             H_new = torch.from_numpy(np.stack([fits[b] for b in ok]))
-            seen_new = warp_to_current(des[idx], H_new, grid)
-            S_n, c_n, log_n, f_n = self._coarse(feats_cur[idx], seen_new, grid)
-            S, confidence, log_S, f_cur, seen = (t.index_copy(0, idx, n) for t, n in
-                                                 ((S, S_n), (confidence, c_n), (log_S, log_n), (f_cur, f_n), (seen, seen_new)))
             H[idx.cpu()] = H_new
-        return S, confidence, log_S, f_cur, H.to(dev, torch.float32), seen
+            seen = seen.index_copy(0, idx, warp_to_current(des[idx], H_new, grid))
+            if p < self.config.align_passes - 1:
+                with torch.no_grad():
+                    S_n, c_n, log_n, f_n = self._coarse(feats_cur[idx], seen[idx], grid)
+                S, confidence, log_S, f_cur = (t.index_copy(0, idx, n) for t, n in
+                                               ((S, S_n), (confidence, c_n), (log_S, log_n), (f_cur, f_n)))
+        # the last matching, of every pair against its final alignment, with gradient (the
+        # current image's features again only where the backbone learns)
+        learns = torch.is_grad_enabled() and any(q.requires_grad for q in self.backbone.parameters())
+        S, confidence, log_S, f_cur = (self._coarse(x[:B], seen, grid, current_is_image=True) if learns
+                                       else self._coarse(feats_cur, seen, grid))
+        return S, confidence, log_S, f_cur, H.to(dev, torch.float32), seen, turn_logits
 
     def _quarter_turn_search(self, feats, des, grid, S, confidence, log_S, f_cur):
         """``model.rotation_search``: the coarse matching of the current image against the

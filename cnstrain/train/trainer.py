@@ -221,7 +221,13 @@ class Trainer:
             ctx = self.net.no_sync() if (not sync and hasattr(self.net, "no_sync")) else contextlib.nullcontext()
             with ctx:
                 with autocast_for(recipe, self.device):
-                    out = self.net(batch["current"], batch["desired"], batch.get("match_xy"), teacher_at(self.step, recipe))
+                    extra = {}
+                    if recipe.model.turn_head and recipe.loss.turn > 0:  # the search follows the true turn
+                        from ..model.align import turns_from_labels
+
+                        extra["turns"] = turns_from_labels(batch["label"])
+                    out = self.net(batch["current"], batch["desired"], batch.get("match_xy"), teacher_at(self.step, recipe),
+                                   **extra)
                 total, terms = recipe_loss(out, batch, recipe)
                 self.scaler.scale(total / t.grad_accum).backward()
             values = torch.tensor([float(total.detach())] + [float(v.detach()) for v in terms.values()],

@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 
 from ..losses import (certainty_loss, in_window, match_accuracy, matching_loss, refine_errors, refine_loss, servo_loss,
-                      visibility_loss)
+                      turn_loss, visibility_loss)
 from ..recipe import TrainRecipe
 from .distributed import autocast_for
 
@@ -22,6 +22,10 @@ def recipe_loss(out, batch: dict, recipe: TrainRecipe) -> tuple[torch.Tensor, di
     w = recipe.loss
     total, ln, ld = servo_loss(out, batch["label"], w.norm, w.direction)
     terms = {"loss_norm": ln, "loss_dir": ld}
+    if out.turn_logits is not None:
+        terms["loss_turn"] = turn_loss(out, batch["label"])
+        if w.turn > 0:
+            total = total + w.turn * terms["loss_turn"]
     if "match_xy" in batch and out.log_scores is not None:
         terms["loss_match"] = matching_loss(out, batch["match_xy"], w.matching_target)
         if out.refined_xy is not None:
@@ -45,7 +49,9 @@ def validation_loss(model, loader_factory, recipe: TrainRecipe, device) -> dict 
     ``val_loss_refine``, ``val_loss_vis``, ``val_refine_px`` / ``val_refine_px_median`` (end-point
     error in model pixels of the refined matches in reach) and ``val_vis_acc``, with
     ``model.refine_lk`` ``val_polish_px`` / ``val_polish_px_median`` (the same of the polished ones); with a match
-    certainty head ``val_loss_cert`` and ``val_cert_acc`` (its logit's sign against "in reach").
+    certainty head ``val_loss_cert`` and ``val_cert_acc`` (its logit's sign against "in reach"); with
+    a turn head ``val_loss_turn`` and ``val_turn_acc`` (its chosen quarter turn is the one nearest
+    the true in-plane rotation).
 
     ``loader_factory()`` gives a fresh iterator over val batches, or None without val samples
     (:meth:`~cnstrain.train.streams.Streams.val_iter`); None is returned then, and when the
@@ -56,6 +62,7 @@ def validation_loss(model, loader_factory, recipe: TrainRecipe, device) -> dict 
     model.eval()
     sums, n, hits, seen = {}, 0, 0.0, 0
     errors, polished, vis_hits, vis_n, cert_hits = [], [], 0, 0, 0
+    turn_hits = turn_n = 0
     w = recipe.loss
     with autocast_for(recipe, device):
         for i, batch in enumerate(it):
@@ -70,6 +77,11 @@ def validation_loss(model, loader_factory, recipe: TrainRecipe, device) -> dict 
             for key, v in row.items():
                 sums[key] = sums.get(key, 0.0) + v * k
             n += k
+            if out.turn_logits is not None:
+                from ..model.align import turns_from_labels
+
+                turn_hits += int((out.turn_logits.argmax(dim=1).cpu() == turns_from_labels(b["label"].cpu())).sum())
+                turn_n += k
             if "match_xy" in b:
                 acc, m = match_accuracy(out, b["match_xy"])
                 if m:
@@ -97,6 +109,8 @@ def validation_loss(model, loader_factory, recipe: TrainRecipe, device) -> dict 
         px = torch.cat(polished) * recipe.model.patch
         result["val_polish_px"] = float(px.mean())
         result["val_polish_px_median"] = float(px.median())
+    if turn_n:
+        result["val_turn_acc"] = turn_hits / turn_n
     if vis_n:
         result["val_vis_acc"] = vis_hits / vis_n
         if recipe.model.match_certainty:

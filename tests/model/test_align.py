@@ -145,3 +145,61 @@ def test_given_turns_replace_the_search_and_config_refusals():
         small(turn_margin=-0.1)
     with pytest.raises(ValueError, match="align_threshold"):
         small(align_passes=1, align_threshold=0)
+
+
+@pytest.mark.usefixtures("shared_cache")
+def test_the_turn_from_a_label_is_the_pixel_rotation_a_rendered_roll_gives():
+    """A camera rolled about its optical axis by j quarter turns renders the desired image
+    rotated by a quarter-turn permutation; the turn that the pair's label gives
+    (turns_from_labels, from the normalised PBVS label alone) is the one whose rot90 of the
+    desired image is the current image, and its soft target peaks there."""
+    from scipy.spatial.transform import Rotation
+
+    from cnsdata.geometry import Intrinsics, look_at, make_pose, normalized_label, relative_pose
+    from cnsdata.sim.render import Renderer
+    from cnsdata.sim.scene import SceneConfig, assemble_scene
+    from cnstrain.model.align import turn_targets, turns_from_labels
+
+    spec = assemble_scene(np.random.default_rng(21), "pybullet_data", SceneConfig(min_objects=3), 1.0, "train", "r")
+    K = Intrinsics.canonical(64)
+    T_des = look_at(np.array([0.1, -0.2, 0.9]), np.zeros(3))
+    with Renderer(64, 64) as r:
+        r.load_scene(spec)
+        des = torch.from_numpy(r.render(T_des, K).rgb.copy()).permute(2, 0, 1)
+        for j, extra in ((1, 0.0), (2, 10.0), (3, -20.0)):
+            roll = make_pose(Rotation.from_euler("z", 90.0 * j + extra, degrees=True).as_matrix(), np.zeros(3))
+            T_cur = T_des @ roll
+            cur = torch.from_numpy(r.render(T_cur, K).rgb.copy()).permute(2, 0, 1)
+            label = torch.from_numpy(normalized_label(relative_pose(T_des, T_cur), 1.0))[None]
+            k = int(turns_from_labels(label)[0])
+            assert int(turn_targets(label)[0].argmax()) == k
+            err = [float((torch.rot90(des, m, dims=(-2, -1)).float() - cur.float()).abs().mean()) for m in range(4)]
+            assert int(np.argmin(err)) == k, err
+            if extra == 0.0:
+                assert err[k] < 1.0  # an exact permutation, up to the rasteriser's edges
+
+
+def test_the_turn_head_scores_the_four_turns_and_learns_while_given_turns_are_followed():
+    from cnstrain.losses import turn_loss
+    from cnstrain.model.align import turn_targets
+
+    torch.manual_seed(1)
+    net = CNSNet(small(rotation_search=True, align_passes=1, turn_head=True))
+    cur = torch.randint(0, 256, (3, 3, 64, 64), dtype=torch.uint8)
+    des = torch.randint(0, 256, (3, 3, 64, 64), dtype=torch.uint8)
+    net.eval()
+    with torch.no_grad():
+        out = net(cur, des)
+    assert out.turn_logits.shape == (3, 4)
+    chosen = out.turn_logits.argmax(dim=1)
+    net.train()
+    label = torch.tensor([[0.1, 0.0, 0.0, 0.0, 0.0, -1.5], [0.0, 0.1, 0.0, 0.0, 0.0, 3.0], [0.0, 0.0, 0.1, 0.0, 0.0, 0.0]])
+    given = (chosen + 1) % 4
+    out = net(cur, des, turns=given)
+    loss = turn_loss(out, label)
+    want = -(turn_targets(label) * torch.log_softmax(out.turn_logits, dim=-1)).sum(-1).mean()
+    assert float(loss.detach()) == pytest.approx(float(want.detach()), rel=1e-6)
+    loss.backward()
+    assert net.turn_head.mlp[0].weight.grad is not None and net.turn_head.scale.grad.abs() > 0
+    with pytest.raises(ValueError, match="turn_head needs"):
+        small(turn_head=True)
