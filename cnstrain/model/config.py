@@ -146,6 +146,12 @@ class ModelConfig:
     desired image's own coordinates. For wide viewpoint changes: a matcher trained on near poses
     then sees a near pair (docs/model.md). One coarse pass more per alignment pass; 0: off."""
 
+    turn_select: str = optional_key("confidence")
+    """``rotation_search`` with ``align_passes``: how the quarter turn is chosen: the highest
+    mean confidence of each turn's first matching ("confidence"), or of the matching after each
+    turn's first alignment pass ("aligned": four alignments, in one batch; the alignment undoes
+    the zoom and the rest of the rotation that the first matching cannot see past)."""
+
     turn_head: bool = optional_key(False)
     """With ``rotation_search`` and ``align_passes``: choose the quarter turn by a learned score
     instead of the mean confidence: each candidate's current features after cross attention
@@ -231,6 +237,8 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.align_passes must be an integer in [0, 4], got {self.align_passes!r}")
         if self.align_passes and not self.refine:
             raise ValueError("ModelConfig.align_passes needs refine = true (the refined matches are mapped back)")
+        if self.turn_select not in ("confidence", "aligned"):
+            raise ValueError(f"ModelConfig.turn_select must be 'confidence' or 'aligned', got {self.turn_select!r}")
         if not isinstance(self.turn_head, bool):
             raise ValueError(f"ModelConfig.turn_head must be true or false, got {self.turn_head!r}")
         if self.turn_head and not (self.rotation_search and self.align_passes):

@@ -300,69 +300,88 @@ class CNSNet(nn.Module):
     def _align(self, x, grid, turns=None):
         """``model.align_passes``: steps (1)-(3) on the desired image aligned to the current one
         (cnstrain.model.align), ``x`` [2B, 3, H, W] the normalised current then desired images.
-        Start: the quarter turns ``turns`` [B] if given, else with ``rotation_search`` the most
-        confident of the four (TURN_MARGIN over the given orientation), else the desired image
-        as given. Each pass fits a map to the coarse matches so far (their 3 x 3 expectations,
-        mapped into the desired image) by RANSAC, a similarity on the first pass and homographies
-        after, warps the desired image by it and matches again; a pair whose fit fails keeps what
-        it had. -> (S, confidence, log S, current features, H [B, 3, 3], the aligned desired
-        image [B, 3, H, W]), S over the aligned image's patches."""
+
+        Start: the quarter turns ``turns`` [B] if given, else with ``rotation_search`` the best
+        of the four, else the desired image as given. Each pass fits a map to the coarse matches
+        so far (their 3 x 3 expectations, mapped into the desired image) by RANSAC, a similarity
+        on the first pass and homographies after, warps the desired image by it and matches
+        again; a pair whose fit fails keeps what it had. The best turn is the one with the
+        highest mean confidence (TURN_MARGIN over the given orientation), of its first matching
+        (``turn_select = "confidence"``), of the matching after its first alignment pass
+        (``"aligned"``: each of the four is aligned), or by the learned score (``turn_head``).
+        -> (S, confidence, log S, current features, H [B, 3, 3], the aligned desired image
+        [B, 3, H, W], the turn head's logits [B, 4] or None), S over the aligned image's patches."""
         B, dev = x.shape[0] // 2, x.device
         des = x[B:]
         turn_logits = None
+        done = 0  # alignment passes already made
         search = self.config.rotation_search and (turns is None or (self.config.turn_head and self.training))
-        if search:
-            # the four orientations in one batch (one backbone and one matcher call)
-            turned = torch.cat([des] + [torch.rot90(des, k, dims=(-2, -1)) for k in (1, 2, 3)])
-            with torch.no_grad():
+        with torch.no_grad():  # only the last matching learns
+            if search:
+                # the four orientations in one batch (one backbone and one matcher call)
+                turned = torch.cat([des] + [torch.rot90(des, k, dims=(-2, -1)) for k in (1, 2, 3)])
                 feats = self.backbone(torch.cat([x[:B], turned]))
-                parts = self._coarse_from(feats[:B].repeat(4, 1, 1), feats[B:], grid)
-            cands = [tuple(t[i * B:(i + 1) * B] for t in parts) for i in range(4)]
-            score = torch.stack([c.mean(dim=-1) for _, c, _, _ in cands], dim=1)  # [B, 4]
-            if self.config.turn_head:  # a learned score of each turn; the margin does not apply
-                turn_logits = self.turn_head(parts[3], parts[1]).view(4, B).T  # [B, 4]
-                chosen = turn_logits.argmax(dim=1)
+                feats_cur = feats[:B]
+                parts = self._coarse_from(feats_cur.repeat(4, 1, 1), feats[B:], grid)
+                H4 = torch.stack([turn_map(k, grid) for k in range(4) for _ in range(B)])  # [4B, 3, 3]
+                seen4 = turned
+                if self.config.turn_select == "aligned":
+                    parts, H4, seen4 = self._align_pass(parts, H4, seen4, des.repeat(4, 1, 1, 1), feats_cur.repeat(4, 1, 1),
+                                                        grid, "similarity")
+                    done = 1
+                score = parts[1].mean(dim=-1).view(4, B).T  # [B, 4]
+                if self.config.turn_head:
+                    with torch.enable_grad():
+                        turn_logits = self.turn_head(parts[3], parts[1]).view(4, B).T  # [B, 4]
+                    chosen = turn_logits.argmax(dim=1)
+                else:
+                    other = score[:, 1:].argmax(dim=1) + 1
+                    keep = score.gather(1, other[:, None]).squeeze(1) <= (1.0 + self.TURN_MARGIN) * score[:, 0]
+                    chosen = torch.where(keep, torch.zeros_like(other), other)  # [B]
+                if turns is not None:  # training: the given (true) turns are followed, the head still learns
+                    chosen = turns.to(dev).long() % 4
+                at = chosen * B + torch.arange(B, device=dev)  # rows of the chosen candidates
+                S, confidence, log_S, f_cur = (t[at] for t in parts)
+                H, seen = H4[at.cpu()], seen4[at]
             else:
-                other = score[:, 1:].argmax(dim=1) + 1
-                keep = score.gather(1, other[:, None]).squeeze(1) <= (1.0 + self.TURN_MARGIN) * score[:, 0]
-                chosen = torch.where(keep, torch.zeros_like(other), other)  # [B]
-            if turns is not None:  # training: the given (true) turns are followed, the head still learns
-                chosen = turns.to(dev).long() % 4
-            rows = torch.arange(B, device=dev)
-            S, confidence, log_S, f_cur = (torch.stack(t, dim=1)[rows, chosen] for t in zip(*cands))
-            pick = chosen.tolist()
-            seen = torch.stack([torch.rot90(des[b], k, dims=(-2, -1)) for b, k in enumerate(pick)])
-        else:
-            pick = [0] * B if turns is None else [int(k) % 4 for k in turns.tolist()]
-            seen = torch.stack([torch.rot90(des[b], k, dims=(-2, -1)) for b, k in enumerate(pick)])
-            with torch.no_grad():
+                pick = [0] * B if turns is None else [int(k) % 4 for k in turns.tolist()]
+                seen = torch.stack([torch.rot90(des[b], k, dims=(-2, -1)) for b, k in enumerate(pick)])
                 feats = self.backbone(torch.cat([x[:B], seen]))
-                S, confidence, log_S, f_cur = self._coarse_from(feats[:B], feats[B:], grid)
-        H = torch.stack([turn_map(k, grid) for k in pick])
-        feats_cur = feats[:B]
-        src = patch_positions(*grid).double().numpy()
-        for p in range(self.config.align_passes):
-            kind = "similarity" if p == 0 else "homography"
-            dst = map_points(H, local_expectation(S, grid)).double().cpu().numpy()  # [B, N, 2] desired
-            fits = [robust_map(src, dst[b], kind, self.config.align_threshold)[0] for b in range(B)]
-            ok = [b for b in range(B) if fits[b] is not None]
-            if not ok:
-                break
-            idx = torch.tensor(ok, device=dev)
-            H_new = torch.from_numpy(np.stack([fits[b] for b in ok]))
-            H[idx.cpu()] = H_new
-            seen = seen.index_copy(0, idx, warp_to_current(des[idx], H_new, grid))
-            if p < self.config.align_passes - 1:
-                with torch.no_grad():
-                    S_n, c_n, log_n, f_n = self._coarse(feats_cur[idx], seen[idx], grid)
-                S, confidence, log_S, f_cur = (t.index_copy(0, idx, n) for t, n in
-                                               ((S, S_n), (confidence, c_n), (log_S, log_n), (f_cur, f_n)))
+                feats_cur = feats[:B]
+                S, confidence, log_S, f_cur = self._coarse_from(feats_cur, feats[B:], grid)
+                H = torch.stack([turn_map(k, grid) for k in pick])
+            for p in range(done, self.config.align_passes):
+                kind = "similarity" if p == 0 else "homography"
+                (S, confidence, log_S, f_cur), H, seen = self._align_pass((S, confidence, log_S, f_cur), H, seen, des,
+                                                                          feats_cur, grid, kind,
+                                                                          match=p < self.config.align_passes - 1)
         # the last matching, of every pair against its final alignment, with gradient (the
         # current image's features again only where the backbone learns)
         learns = torch.is_grad_enabled() and any(q.requires_grad for q in self.backbone.parameters())
         S, confidence, log_S, f_cur = (self._coarse(x[:B], seen, grid, current_is_image=True) if learns
                                        else self._coarse(feats_cur, seen, grid))
         return S, confidence, log_S, f_cur, H.to(dev, torch.float32), seen, turn_logits
+
+    def _align_pass(self, parts, H, seen, des, feats_cur, grid, kind, match: bool = True):
+        """One alignment pass over M pairs: fit ``kind`` to the coarse matches of ``parts`` (S,
+        confidence, log S, current features), mapped into the desired images ``des`` [M, 3, H,
+        W] by ``H`` [M, 3, 3]; where a fit exists, warp ``des`` by it (``seen``) and, with
+        ``match``, match again. -> (parts, H, seen), unchanged where the fit failed."""
+        src = patch_positions(*grid).double().numpy()
+        S = parts[0]
+        dst = map_points(H, local_expectation(S, grid)).double().cpu().numpy()  # [M, N, 2] desired
+        fits = [robust_map(src, dst[b], kind, self.config.align_threshold)[0] for b in range(len(dst))]
+        ok = [b for b in range(len(dst)) if fits[b] is not None]
+        if not ok:
+            return parts, H, seen
+        idx = torch.tensor(ok, device=S.device)
+        H = H.clone()
+        H[idx.cpu()] = torch.from_numpy(np.stack([fits[b] for b in ok])).to(H.dtype)
+        seen = seen.index_copy(0, idx, warp_to_current(des[idx], H[idx.cpu()], grid))
+        if match:
+            new = self._coarse(feats_cur[idx], seen[idx], grid)
+            parts = tuple(t.index_copy(0, idx, n) for t, n in zip(parts, new))
+        return parts, H, seen
 
     def _quarter_turn_search(self, feats, des, grid, S, confidence, log_S, f_cur):
         """``model.rotation_search``: the coarse matching of the current image against the

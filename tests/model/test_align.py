@@ -84,6 +84,23 @@ def test_the_truth_in_the_aligned_frame_is_the_current_patch_grid_when_the_turn_
     assert torch.isnan(aligned_truth(out, far)[0, 0]).all()
 
 
+def test_aligned_turn_selection_keeps_the_turn_whose_alignment_matches_best():
+    """turn_select = "aligned": each of the four turns is aligned and matched again, and the one
+    with the highest mean confidence after that wins; the same as starting from each turn in
+    turn (forward(turns=k): one alignment pass from that turn) and keeping the most confident."""
+    torch.manual_seed(3)
+    net = CNSNet(small(rotation_search=True, turn_margin=0.0, align_passes=1, turn_select="aligned")).eval()
+    cur = torch.randint(0, 256, (1, 3, 64, 64), dtype=torch.uint8)
+    des = torch.rot90(cur, 1, dims=(-2, -1))  # the turn that undoes it aligns the image with itself
+    with torch.no_grad():
+        got = net(cur, des)
+        each = [net(cur, des, turns=torch.tensor([k])) for k in range(4)]
+    best = int(np.argmax([float(o.confidence.mean()) for o in each]))
+    assert best == 3
+    assert torch.allclose(got.log_scores, each[best].log_scores, atol=1e-4)
+    assert torch.allclose(got.align_map, each[best].align_map, atol=1e-4)
+
+
 def test_aligned_network_is_equivariant_to_quarter_turns_of_the_desired_image_and_consistent():
     """With the search (margin 0) and an alignment pass the network sees the same candidates
     whether or not the desired image was turned first: the same aligned S (in the current
@@ -203,3 +220,5 @@ def test_the_turn_head_scores_the_four_turns_and_learns_while_given_turns_are_fo
     assert net.turn_head.mlp[0].weight.grad is not None and net.turn_head.scale.grad.abs() > 0
     with pytest.raises(ValueError, match="turn_head needs"):
         small(turn_head=True)
+    with pytest.raises(ValueError, match="turn_select"):
+        small(turn_select="inliers")
