@@ -96,10 +96,11 @@ class NeuralPolicy:
     ``arrive``: command zero once the network's predicted normalised speed sigma(l) (its
     estimate of the unit-world distance to the goal, |v*|) is below this: the policy judges
     itself arrived and holds still, so the loop's stop rule can end the episode (0: off).
-    ``search_every``: with a model that aligns the pair (``model.align_passes``), how often (in
-    steps) the quarter turns are searched again; in between, each step starts its alignment from
-    the turn nearest the previous step's map (the relative rotation changes little in one step),
-    which costs one coarse pass instead of four (1: search every step).
+    ``search_every``: with a model that aligns the pair (``model.align_passes``), the policy
+    turns the current image by the quarter turn it tracks before the network sees it and puts the
+    turn back into the velocity exactly (:meth:`_aligned_step`); how often (in steps) the model
+    searches the four turns again; in between it starts from the tracked one, one coarse pass
+    instead of four (1: search every step).
     """
 
     def __init__(self, model: CNSNet, hybrid: bool = True, focal_aware: bool = True,
@@ -171,23 +172,26 @@ class NeuralPolicy:
     def act(self, obs: Observation) -> np.ndarray:
         cur, des = self._tensor(obs.current_rgb), self._tensor(obs.desired_rgb)
         match_xy = self._true_matches(obs) if self.needs_depth else None
-        kwargs = {}
-        if self.model.config.align_passes and self._turns is not None and self._step % self.search_every:
-            kwargs["turns"] = self._turns
-        with torch.inference_mode(), self._autocast():
-            out = self.model(cur, des, match_xy, **kwargs)
+        if self.model.config.align_passes:
+            out, k = self._aligned_step(cur, des)
+        else:
+            with torch.inference_mode(), self._autocast():
+                out = self.model(cur, des, match_xy)
+            k = 0
         self._step += 1
-        if out.align_map is not None:
-            from .model.align import turn_of
-
-            self._turns = turn_of(out.align_map, out.grid)
         v_norm = out.velocity()[0].double().cpu().numpy()
+        xy = patch_positions(*out.grid).double().numpy()  # [N, 2] patch centres, patch units
+        xy_cur = xy
+        if k:  # the network saw the current image turned by -k quarter turns: back to the camera's own
+            from .model.align import map_points, turn_map, unturn_velocity
+
+            v_norm = unturn_velocity(v_norm, k)
+            xy_cur = map_points(turn_map(-k, out.grid).float()[None], torch.from_numpy(xy).float()[None])[0].double().numpy()
         K_can = Intrinsics.canonical(self.size)
         v_real = denormalize_velocity(v_norm, obs.K, obs.d_star, K_canonical=K_can, focal_aware=self.focal_aware)
 
         conf = out.confidence[0].double().cpu().numpy()
-        xy = patch_positions(*out.grid).double().numpy()  # [N, 2] patch centres, patch units
-        xg_c, xg_d = gravity_centres(self._matching_rows(out), conf, xy, xy)
+        xg_c, xg_d = gravity_centres(self._matching_rows(out), conf, xy_cur, xy)
         n16 = out.grid[0] * out.grid[1]
         hybrid = self.hybrid and use_hybrid(xg_c, xg_d, n16)
         if hybrid:
@@ -200,6 +204,36 @@ class NeuralPolicy:
             v = np.zeros(6)
         self.last = StepInfo(v_norm, v_real, xg_c, xg_d, hybrid, v)
         return v
+
+    def _aligned_step(self, cur: torch.Tensor, des: torch.Tensor):
+        """One forward of an aligning model (``model.align_passes``) with the quarter turn
+        between the images taken out: the current image is turned by -k quarter turns, k the
+        turn tracked from the previous steps (the network then sees at most the residual
+        rotation, where it is most accurate, and the turn is put back exactly by
+        :func:`cnstrain.model.align.unturn_velocity`). Every ``search_every`` steps, and at the
+        first, the model searches the turns itself; where the alignment it ends with is turned
+        by a quarter turn or more, k moves by that and the step is run again on the newly
+        turned image. -> (the network's output on the turned pair, k)."""
+        from .model.align import turn_of
+
+        search = self._turns is None or self._step % self.search_every == 0
+        k = 0 if self._turns is None else int(self._turns[0])
+        for attempt in range(2):
+            turned = torch.rot90(cur, -k, dims=(-2, -1)) if k else cur
+            kwargs = {} if search else {"turns": torch.zeros(1, dtype=torch.long)}
+            with torch.inference_mode(), self._autocast():
+                out = self.model(turned, des, **kwargs)
+            extra = int(turn_of(out.align_map, out.grid, self.TURN_HYSTERESIS_DEG)[0])
+            if extra == 0 or attempt == 1:
+                break
+            k, search = (k + extra) % 4, False
+        self._turns = torch.tensor([(k + extra) % 4])
+        return out, k
+
+    TURN_HYSTERESIS_DEG = 60.0
+    """The tracked quarter turn moves only once the residual rotation left after it exceeds this
+    (degrees): between 45 and 60 both neighbours serve, and flipping between them every step
+    would change what the controller reads."""
 
     @staticmethod
     def _matching_rows(out) -> np.ndarray:

@@ -88,18 +88,26 @@ def robust_map(src: np.ndarray, dst: np.ndarray, kind: str, threshold: float) ->
     return H.astype(np.float64), int(inliers.sum())
 
 
-def turn_of(H: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
-    """[B] the quarter turn (0-3) nearest to the in-plane rotation of maps ``H`` [B, 3, 3] at
-    the image centre (their Jacobian there, its rotation part): where a closed loop restarts
-    the next step's alignment (``CNSNet.forward(..., turns=)``), as the turn of
-    :func:`turn_map` of k is k."""
+def rotation_of(H: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+    """[B] the in-plane rotation (radians, (-pi, pi]) of maps ``H`` [B, 3, 3] at the image
+    centre: the rotation part of their Jacobian there (the angle of :func:`turn_map` of k is
+    k pi / 2)."""
     H = H.double()
     c = torch.tensor([grid[1] / 2.0, grid[0] / 2.0, 1.0], dtype=torch.float64)
     q = H @ c  # [B, 3]
     w = q[:, 2:3]
     J = (H[:, :2, :2] - q[:, :2, None] * H[:, 2:3, :2] / w[..., None]) / w[..., None]  # d(Hp)/dp at c
-    angle = torch.atan2(J[:, 1, 0] - J[:, 0, 1], J[:, 0, 0] + J[:, 1, 1])
-    return torch.remainder(torch.round(angle / (torch.pi / 2)), 4).long()
+    return torch.atan2(J[:, 1, 0] - J[:, 0, 1], J[:, 0, 0] + J[:, 1, 1])
+
+
+def turn_of(H: torch.Tensor, grid: tuple[int, int], hysteresis_deg: float = 45.0) -> torch.Tensor:
+    """[B] the quarter turn (0-3) nearest to the in-plane rotation of maps ``H`` [B, 3, 3] at
+    the image centre (:func:`rotation_of`); with ``hysteresis_deg`` above 45, a rotation within
+    that many degrees of no turn is no turn (a closed loop that tracks the turn then does not
+    flip between two neighbours while the rotation sits near 45 degrees)."""
+    angle = rotation_of(H, grid)
+    k = torch.remainder(torch.round(angle / (torch.pi / 2)), 4).long()
+    return torch.where(angle.abs() <= np.radians(hysteresis_deg), torch.zeros_like(k), k)
 
 
 TURN_SIGMA_DEG = 30.0
@@ -133,3 +141,15 @@ def turn_targets(label: torch.Tensor, sigma_deg: float = TURN_SIGMA_DEG) -> torc
     d = torch.remainder(roll - k + torch.pi, 2 * torch.pi) - torch.pi
     logits = -0.5 * (d / torch.deg2rad(torch.tensor(sigma_deg, dtype=torch.float64))) ** 2
     return torch.softmax(logits, dim=-1).float()
+
+
+def unturn_velocity(v: np.ndarray, k: int) -> np.ndarray:
+    """The PBVS velocity (6,) of the current camera from ``v``, that of the virtual camera whose
+    image is the current one turned by -k quarter turns (``torch.rot90(current, -k)``: the
+    camera rolled by -90k degrees about its optical axis, T_cur Rz(-90 k)). Exact in the pose:
+    the relative pose behind ``v`` (inverse PBVS, gain 1) composed with the roll, PBVS again."""
+    from cnsdata.geometry import inverse_pbvs, make_pose, pbvs_velocity
+
+    a = np.pi / 2 * (k % 4)
+    roll = make_pose(np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]]), np.zeros(3))
+    return pbvs_velocity(inverse_pbvs(np.asarray(v, np.float64)) @ roll)

@@ -140,6 +140,22 @@ def test_turn_of_a_map_is_the_nearest_quarter_turn():
     H = torch.tensor([[[1.3 * np.cos(a), -1.3 * np.sin(a), 2.0], [1.3 * np.sin(a), 1.3 * np.cos(a), 1.0],
                        [0.01, -0.02, 1.0]]])
     assert int(turn_of(H, (8, 8))[0]) == 1 and int(turn_of(torch.linalg.inv(H), (8, 8))[0]) == 3
+    a = np.radians(55.0)  # within the hysteresis no turn, beyond it the nearest
+    R55 = torch.tensor([[[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]]])
+    assert int(turn_of(R55, (8, 8))[0]) == 1 and int(turn_of(R55, (8, 8), hysteresis_deg=60.0)[0]) == 0
+
+
+def test_unturn_velocity_is_the_pbvs_of_the_rolled_back_pose():
+    from scipy.spatial.transform import Rotation
+
+    from cnsdata.geometry import make_pose, pbvs_velocity
+    from cnstrain.model.align import unturn_velocity
+
+    rng = np.random.default_rng(5)
+    for k in range(4):
+        T = make_pose(Rotation.from_rotvec(rng.normal(size=3) * 0.8).as_matrix(), rng.normal(size=3) * 0.3)
+        roll = make_pose(Rotation.from_euler("z", -90.0 * k, degrees=True).as_matrix(), np.zeros(3))
+        np.testing.assert_allclose(unturn_velocity(pbvs_velocity(T @ roll), k), pbvs_velocity(T), atol=1e-9)
 
 
 def test_given_turns_replace_the_search_and_config_refusals():
@@ -222,3 +238,43 @@ def test_the_turn_head_scores_the_four_turns_and_learns_while_given_turns_are_fo
         small(turn_head=True)
     with pytest.raises(ValueError, match="turn_select"):
         small(turn_select="inliers")
+
+
+@pytest.mark.usefixtures("shared_cache")
+def test_the_policy_takes_quarter_turns_of_the_current_view_out_exactly():
+    """A camera rolled by a quarter turn sees its image turned (rot90); the aligning policy
+    turns it back before the network, so the network sees the same pair, and the velocity it
+    returns is that of the rolled camera: the PBVS of the same estimated pose rolled."""
+    from pathlib import Path
+
+    from scipy.spatial.transform import Rotation
+
+    from cnsdata.control.policy import Observation
+    from cnsdata.geometry import Intrinsics, inverse_pbvs, look_at, make_pose, pbvs_velocity
+    from cnsdata.sim.render import Renderer
+    from cnsdata.sim.scene import SceneConfig, assemble_scene
+    from cnstrain.export import with_model_settings
+    from cnstrain.model import load_model
+    from cnstrain.policy import NeuralPolicy
+
+    weights = Path(__file__).resolve().parents[2] / "policies" / "cpu-P-near-error-short-plane" / "model.safetensors"
+    model = with_model_settings(load_model(weights), ["rotation_search=true", "turn_margin=0.0", "align_passes=1",
+                                                      "refine_plane=false"], weights)
+    spec = assemble_scene(np.random.default_rng(21), "pybullet_data", SceneConfig(min_objects=3), 1.0, "train", "r")
+    K = Intrinsics.canonical(128)
+    T_des = look_at(np.array([0.05, -0.1, 0.8]), np.zeros(3))
+    T_cur = look_at(np.array([-0.2, 0.15, 0.75]), np.zeros(3)) @ make_pose(
+        Rotation.from_euler("z", 100.0, degrees=True).as_matrix(), np.zeros(3))
+    with Renderer(128, 128) as r:
+        r.load_scene(spec)
+        des, cur = r.render(T_des, K).rgb.copy(), r.render(T_cur, K).rgb.copy()
+    velocities = []
+    for j in range(2):
+        policy = NeuralPolicy(model, hybrid=False)
+        obs = Observation(np.ascontiguousarray(np.rot90(cur, j)), des, K, 0.8, T_cur, T_des)  # the camera rolled by 90 j deg
+        policy.reset(obs)
+        velocities.append(policy.act(obs))
+        assert policy._turns is not None
+    roll = make_pose(Rotation.from_euler("z", 90.0, degrees=True).as_matrix(), np.zeros(3))
+    want = pbvs_velocity(inverse_pbvs(velocities[0]) @ roll)
+    np.testing.assert_allclose(velocities[1], want, atol=1e-6)
