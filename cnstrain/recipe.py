@@ -184,6 +184,12 @@ class TrainConfig:
     from 1 at step 0 to 0 here (a pure function of the step, so resumption stays exact; needs
     ground-truth matches, i.e. depth in the data). The matching loss always trains the learned
     S, and validation never mixes. 0: off."""
+    derotate: bool = optional_key(False)
+    """Roll each pair's current camera by the quarter turn nearest its in-plane rotation before
+    the network sees it (cnstrain.model.align.turn_current: the current image turned, the label
+    and the ground-truth matches of the rolled camera), in training and validation: the network
+    learns the residual rotation that an aligning policy, which takes the quarter turn out
+    itself (cnstrain.policy.NeuralPolicy), leaves it."""
     max_minutes: float = 0.0
     """Wall-clock budget of the training loop in minutes, summed over resumes (0: none). When
     it is spent the run checkpoints and stops before ``steps``; the schedule still follows
@@ -198,6 +204,8 @@ class TrainConfig:
                 raise ValueError(f"train.{name} must be at least 1, got {getattr(self, name)}")
         if self.teacher_matches_steps < 0:
             raise ValueError(f"train.teacher_matches_steps must be >= 0, got {self.teacher_matches_steps}")
+        if not isinstance(self.derotate, bool):
+            raise ValueError(f"train.derotate must be true or false, got {self.derotate!r}")
         if self.val_every < 0 or self.seed < 0 or self.threads < 0:
             raise ValueError("train.val_every, train.seed and train.threads must be >= 0")
 

@@ -20,6 +20,7 @@ from .checkpoint import model_file
 from .model import load_model
 from .recipe import load_train_recipe
 from .train import Streams, validation_loss
+from .train.validation import recipe_view
 
 
 def load_with_settings(path, settings: list[str] = ()):
@@ -243,6 +244,7 @@ def binned_table(model, recipe) -> dict:
     for i, b in enumerate(it):
         if i >= recipe.train.val_batches:
             break
+        b = recipe_view(b, recipe)
         truth = b.get("match_xy")
         out = model(b["current"], b["desired"], truth)
         label = b["label"].float()

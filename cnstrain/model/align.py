@@ -153,3 +153,36 @@ def unturn_velocity(v: np.ndarray, k: int) -> np.ndarray:
     a = np.pi / 2 * (k % 4)
     roll = make_pose(np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]]), np.zeros(3))
     return pbvs_velocity(inverse_pbvs(np.asarray(v, np.float64)) @ roll)
+
+
+def turn_current(batch: dict, k: torch.Tensor, grid: tuple[int, int]) -> dict:
+    """A batch whose current cameras are rolled by -k quarter turns about their optical axes
+    (``k`` [B] integers): exact new pairs, no rendering. The current image is turned
+    (``torch.rot90(current, -k)``: a square image with the principal point at its centre is
+    permuted, not resampled), the label is the PBVS of the rolled pose
+    (:func:`unturn_velocity` of -k), and the ground-truth matches follow the current patches
+    (their landing points in the desired image do not move). Other keys are kept; K is
+    unchanged (a square image, the principal point at the centre)."""
+    out = dict(batch)
+    ks = [int(v) % 4 for v in k.tolist()]
+    if not any(ks):
+        return out
+    out["current"] = torch.stack([torch.rot90(c, -kk, dims=(-2, -1)) if kk else c for c, kk in zip(batch["current"], ks)])
+    label = batch["label"]
+    out["label"] = torch.stack([torch.from_numpy(unturn_velocity(l.double().numpy(), -kk)).to(l.dtype) if kk else l
+                                for l, kk in zip(label.cpu(), ks)]).to(label.device)
+    if batch.get("match_xy") is not None:
+        from .rope import patch_positions
+
+        p = patch_positions(*grid)  # [N, 2]
+        rows = []
+        for xy, kk in zip(batch["match_xy"], ks):
+            if not kk:
+                rows.append(xy)
+                continue
+            # patch i of the turned image shows the current image at turn_map(-k) of its centre
+            src = map_points(turn_map(-kk, grid).float()[None], p[None])[0]
+            j = ((src[:, 1] - 0.5).round() * grid[1] + (src[:, 0] - 0.5).round()).long()
+            rows.append(xy[j.to(xy.device)])
+        out["match_xy"] = torch.stack(rows)
+    return out

@@ -32,7 +32,7 @@ from .runlog import RunLog, plot_losses
 from .schedule import lr_at, teacher_at
 from .start import check_recipe, load_initial_weights
 from .streams import Streams
-from .validation import recipe_loss, to_device, validation_loss
+from .validation import recipe_loss, recipe_view, to_device, validation_loss
 
 
 def param_groups(model: torch.nn.Module, weight_decay: float):
@@ -216,7 +216,7 @@ class Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         sums = None
         for micro in range(t.grad_accum):
-            batch = to_device(self.streams.next_batch(), self.device)
+            batch = recipe_view(to_device(self.streams.next_batch(), self.device), recipe)
             sync = micro == t.grad_accum - 1 or self.dist.world_size == 1
             ctx = self.net.no_sync() if (not sync and hasattr(self.net, "no_sync")) else contextlib.nullcontext()
             with ctx:

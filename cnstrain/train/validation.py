@@ -16,6 +16,17 @@ def to_device(batch: dict, device: torch.device) -> dict:
     return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
 
 
+def recipe_view(batch: dict, recipe: TrainRecipe) -> dict:
+    """The batch as the recipe's network sees it: with ``train.derotate`` each current camera
+    rolled by the quarter turn nearest the pair's in-plane rotation (:func:`turn_current`)."""
+    if not recipe.train.derotate:
+        return batch
+    from ..model.align import turn_current, turns_from_labels
+
+    m = recipe.model
+    return turn_current(batch, turns_from_labels(batch["label"]), (m.image_size // m.patch,) * 2)
+
+
 def recipe_loss(out, batch: dict, recipe: TrainRecipe) -> tuple[torch.Tensor, dict]:
     """The recipe's weighted loss of one batch and its terms (detached floats are the caller's):
     (total, {"loss_norm", "loss_dir"[, "loss_match"][, "loss_refine", "loss_vis"][, "loss_cert"]})."""
@@ -68,7 +79,7 @@ def validation_loss(model, loader_factory, recipe: TrainRecipe, device) -> dict 
         for i, batch in enumerate(it):
             if i >= recipe.train.val_batches:
                 break
-            b = to_device(batch, device)
+            b = recipe_view(to_device(batch, device), recipe)
             out = model(b["current"], b["desired"], b.get("match_xy"))
             _total, terms = recipe_loss(out, b, recipe)
             k = b["label"].shape[0]

@@ -278,3 +278,44 @@ def test_the_policy_takes_quarter_turns_of_the_current_view_out_exactly():
     roll = make_pose(Rotation.from_euler("z", 90.0, degrees=True).as_matrix(), np.zeros(3))
     want = pbvs_velocity(inverse_pbvs(velocities[0]) @ roll)
     np.testing.assert_allclose(velocities[1], want, atol=1e-6)
+
+
+@pytest.mark.usefixtures("shared_cache")
+def test_a_batch_with_its_current_cameras_rolled_is_the_rendered_rolled_pair():
+    """turn_current against the renderer and the ground-truth matches of the rolled camera:
+    the turned image is the rolled camera's render, the label its PBVS, the matches its
+    reprojected ones."""
+    from scipy.spatial.transform import Rotation
+
+    from cnsdata.geometry import Intrinsics, look_at, make_pose, normalized_label, relative_pose
+    from cnsdata.geometry.correspondence import coarse_matches
+    from cnsdata.sim.render import Renderer
+    from cnsdata.sim.scene import SceneConfig, assemble_scene
+    from cnstrain.model.align import turn_current
+
+    spec = assemble_scene(np.random.default_rng(21), "pybullet_data", SceneConfig(min_objects=3), 1.0, "train", "r")
+    K = Intrinsics.canonical(64)
+    T_des = look_at(np.array([0.1, -0.2, 0.9]), np.zeros(3))
+    T_cur = look_at(np.array([-0.15, 0.1, 0.85]), np.zeros(3))
+    grid = (4, 4)
+    with Renderer(64, 64) as r:
+        r.load_scene(spec)
+        des = r.render(T_des, K, depth=True)
+        cur = r.render(T_cur, K, depth=True)
+        batch = {"current": torch.from_numpy(cur.rgb.copy()).permute(2, 0, 1)[None],
+                 "desired": torch.from_numpy(des.rgb.copy()).permute(2, 0, 1)[None],
+                 "label": torch.from_numpy(normalized_label(relative_pose(T_des, T_cur), 1.0)).float()[None],
+                 "match_xy": torch.from_numpy(coarse_matches(cur.depth, des.depth, K, K, relative_pose(T_des, T_cur), grid)[0])[None]}
+        for k in (1, 2, 3):
+            T_rolled = T_cur @ make_pose(Rotation.from_euler("z", -90.0 * k, degrees=True).as_matrix(), np.zeros(3))
+            rolled = r.render(T_rolled, K, depth=True)
+            got = turn_current(batch, torch.tensor([k]), grid)
+            assert float((got["current"][0].float() - torch.from_numpy(rolled.rgb.copy()).permute(2, 0, 1).float()).abs().mean()) < 1.0
+            want = normalized_label(relative_pose(T_des, T_rolled), 1.0)
+            np.testing.assert_allclose(got["label"][0].numpy(), want, atol=1e-5)
+            truth = coarse_matches(rolled.depth, des.depth, K, K, relative_pose(T_des, T_rolled), grid)[0]
+            seen = np.isfinite(truth).all(-1) & np.isfinite(got["match_xy"][0].numpy()).all(-1)
+            assert seen.sum() >= 8
+            err = np.abs(got["match_xy"][0].numpy()[seen] - truth[seen]).max(axis=1)
+            assert np.median(err) < 0.01 and (err < 0.05).mean() >= 0.9  # a depth edge may rasterise apart
+            assert torch.equal(got["desired"], batch["desired"])

@@ -477,3 +477,35 @@ def test_binned_table_partitions_the_validation_pairs(depth_dataset):
     finally:
         val.ROLL_BINS_DEG = old
     assert one["pairs"] == got["pairs"] and one["match_acc"] == pytest.approx(ref["val_match_acc"], abs=1e-9)
+
+
+def test_derotate_trains_and_validates_on_the_rolled_pairs(depth_dataset, tmp_path):
+    """train.derotate: every batch the network sees (training and validation) is the batch with
+    each current camera rolled by its pair's quarter turn (turn_current of turns_from_labels),
+    so the validation of a derotating recipe is that of the plain recipe on the rolled batches."""
+    from cnstrain.model import CNSNet
+    from cnstrain.model.align import turn_current, turns_from_labels
+    from cnstrain.train import Streams, validation_loss
+    from cnstrain.train.validation import recipe_view
+
+    base = overrides(depth_dataset, "train.val_batches=2", "data.matches=true", "loss.matching=1.0")
+    plain = load_train_recipe(TINY_P, base)
+    rolled = load_train_recipe(TINY_P, base + ["train.derotate=true"])
+    torch.manual_seed(0)
+    model = CNSNet(plain.model).eval()
+    got = validation_loss(model, Streams(rolled, 0, 1).val_iter, rolled, torch.device("cpu"))
+
+    def turned_iter():
+        for b in Streams(plain, 0, 1).val_iter():
+            grid = (plain.model.image_size // plain.model.patch,) * 2
+            yield turn_current(b, turns_from_labels(b["label"]), grid)
+
+    want = validation_loss(model, turned_iter, plain, torch.device("cpu"))
+    assert got["val_loss_dir"] == pytest.approx(want["val_loss_dir"], abs=1e-6)
+    assert got["val_match_acc"] == pytest.approx(want["val_match_acc"], abs=1e-9)
+    b = next(Streams(plain, 0, 1).val_iter())
+    assert recipe_view(b, plain) is b
+    with pytest.raises(UserError, match="derotate"):
+        load_train_recipe(TINY_P, base + ["train.derotate=3"])
+    sets = overrides(depth_dataset, "train.steps=2", "train.derotate=true", "loss.matching=1.0", "train.val_every=2")
+    subprocess.run(cli(tmp_path / "run", sets), check=True, capture_output=True)
