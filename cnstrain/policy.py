@@ -97,7 +97,7 @@ class NeuralPolicy:
     estimate of the unit-world distance to the goal, |v*|) is below this: the policy judges
     itself arrived and holds still, so the loop's stop rule can end the episode (0: off).
     ``search_every``: with a model that aligns the pair (``model.align_passes``), the policy
-    turns the current image by the quarter turn it tracks before the network sees it and puts the
+    turns the desired image by the quarter turn it tracks before the network sees it and puts the
     turn back into the velocity exactly (:meth:`_aligned_step`); how often (in steps) the model
     searches the four turns again; in between it starts from the tracked one, one coarse pass
     instead of four (1: search every step).
@@ -181,17 +181,17 @@ class NeuralPolicy:
         self._step += 1
         v_norm = out.velocity()[0].double().cpu().numpy()
         xy = patch_positions(*out.grid).double().numpy()  # [N, 2] patch centres, patch units
-        xy_cur = xy
-        if k:  # the network saw the current image turned by -k quarter turns: back to the camera's own
+        xy_des = xy
+        if k:  # the network saw the desired image turned by k quarter turns: back to its own
             from .model.align import map_points, turn_map, unturn_velocity
 
             v_norm = unturn_velocity(v_norm, k)
-            xy_cur = map_points(turn_map(-k, out.grid).float()[None], torch.from_numpy(xy).float()[None])[0].double().numpy()
+            xy_des = map_points(turn_map(k, out.grid).float()[None], torch.from_numpy(xy).float()[None])[0].double().numpy()
         K_can = Intrinsics.canonical(self.size)
         v_real = denormalize_velocity(v_norm, obs.K, obs.d_star, K_canonical=K_can, focal_aware=self.focal_aware)
 
         conf = out.confidence[0].double().cpu().numpy()
-        xg_c, xg_d = gravity_centres(self._matching_rows(out), conf, xy_cur, xy)
+        xg_c, xg_d = gravity_centres(self._matching_rows(out), conf, xy, xy_des)
         n16 = out.grid[0] * out.grid[1]
         hybrid = self.hybrid and use_hybrid(xg_c, xg_d, n16)
         if hybrid:
@@ -207,10 +207,10 @@ class NeuralPolicy:
 
     def _aligned_step(self, cur: torch.Tensor, des: torch.Tensor):
         """One forward of an aligning model (``model.align_passes``) with the quarter turn
-        between the images taken out: the current image is turned by -k quarter turns, k the
+        between the images taken out: the desired image is turned by k quarter turns, k the
         turn tracked from the previous steps (the network then sees at most the residual
-        rotation, where it is most accurate, and the turn is put back exactly by
-        :func:`cnstrain.model.align.unturn_velocity`). Every ``search_every`` steps, and at the
+        rotation, where it is most accurate, with the current view upright as in training,
+        and the turn is put back exactly by :func:`cnstrain.model.align.unturn_velocity`). Every ``search_every`` steps, and at the
         first, the model searches the turns itself; where the alignment it ends with is turned
         by a quarter turn or more, k moves by that and the step is run again on the newly
         turned image. -> (the network's output on the turned pair, k)."""
@@ -219,10 +219,10 @@ class NeuralPolicy:
         search = self._turns is None or self._step % self.search_every == 0
         k = 0 if self._turns is None else int(self._turns[0])
         for attempt in range(2):
-            turned = torch.rot90(cur, -k, dims=(-2, -1)) if k else cur
+            turned = torch.rot90(des, k, dims=(-2, -1)) if k else des
             kwargs = {} if search else {"turns": torch.zeros(1, dtype=torch.long)}
             with torch.inference_mode(), self._autocast():
-                out = self.model(turned, des, **kwargs)
+                out = self.model(cur, turned, **kwargs)
             extra = int(turn_of(out.align_map, out.grid, self.TURN_HYSTERESIS_DEG)[0])
             if extra == 0 or attempt == 1:
                 break

@@ -185,11 +185,11 @@ class TrainConfig:
     ground-truth matches, i.e. depth in the data). The matching loss always trains the learned
     S, and validation never mixes. 0: off."""
     derotate: bool = optional_key(False)
-    """Roll each pair's current camera by the quarter turn nearest its in-plane rotation before
-    the network sees it (cnstrain.model.align.turn_current: the current image turned, the label
-    and the ground-truth matches of the rolled camera), in training and validation: the network
-    learns the residual rotation that an aligning policy, which takes the quarter turn out
-    itself (cnstrain.policy.NeuralPolicy), leaves it."""
+    """Roll each pair's desired camera by the quarter turn nearest its in-plane rotation before
+    the network sees it (cnstrain.model.align.turn_desired: the desired image turned, the label
+    and the ground-truth matches towards the rolled camera), in training and validation: the
+    network learns the residual rotation that an aligning policy, which takes the quarter turn
+    out itself (cnstrain.policy.NeuralPolicy), leaves it."""
     max_minutes: float = 0.0
     """Wall-clock budget of the training loop in minutes, summed over resumes (0: none). When
     it is spent the run checkpoints and stops before ``steps``; the schedule still follows
@@ -255,7 +255,8 @@ class TrainRecipe:
         if self.schedule.warmup_steps > self.train.steps:
             raise ValueError(f"schedule.warmup_steps ({self.schedule.warmup_steps}) exceeds train.steps ({self.train.steps})")
         modules = (MODEL_MODULES + (REFINE_MODULES if self.model.refine else ())
-                   + (("certainty",) if self.model.match_certainty else ()))
+                   + (("certainty",) if self.model.match_certainty else ())
+                   + (("turn_head",) if self.model.turn_head else ()))
         named = list(self.train.freeze)
         for entry in self.train.init_modules:
             name, sep, source = entry.partition("=")
@@ -267,6 +268,8 @@ class TrainRecipe:
                 raise ValueError(f"train.freeze / train.init_modules: {name!r} is not a module of this model ({', '.join(modules)})")
         if (self.loss.refine > 0 or self.loss.visibility > 0) and not self.model.refine:
             raise ValueError("loss.refine and loss.visibility need model.refine = true")
+        if self.loss.turn > 0 and not self.model.turn_head:
+            raise ValueError("loss.turn needs model.turn_head = true")
         if self.loss.certainty > 0 and not self.model.match_certainty:
             raise ValueError("loss.certainty needs model.match_certainty = true")
 

@@ -144,45 +144,46 @@ def turn_targets(label: torch.Tensor, sigma_deg: float = TURN_SIGMA_DEG) -> torc
 
 
 def unturn_velocity(v: np.ndarray, k: int) -> np.ndarray:
-    """The PBVS velocity (6,) of the current camera from ``v``, that of the virtual camera whose
-    image is the current one turned by -k quarter turns (``torch.rot90(current, -k)``: the
-    camera rolled by -90k degrees about its optical axis, T_cur Rz(-90 k)). Exact in the pose:
-    the relative pose behind ``v`` (inverse PBVS, gain 1) composed with the roll, PBVS again."""
+    """The PBVS velocity (6,) that brings the current camera to the desired one, from ``v``,
+    the one towards the virtual desired camera whose image is the desired one turned by k
+    quarter turns (``torch.rot90(desired, k)``: that camera rolled by 90k degrees about its
+    optical axis, T_des Rz(90 k)). Exact in the pose: the relative pose behind ``v`` (inverse
+    PBVS, gain 1) seen from the real desired camera, PBVS again."""
     from cnsdata.geometry import inverse_pbvs, make_pose, pbvs_velocity
 
+    return pbvs_velocity(_roll(k) @ inverse_pbvs(np.asarray(v, np.float64)))
+
+
+def _roll(k: int) -> np.ndarray:
+    """[4, 4] the camera roll Rz(90 k) about the optical axis."""
+    from cnsdata.geometry import make_pose
+
     a = np.pi / 2 * (k % 4)
-    roll = make_pose(np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]]), np.zeros(3))
-    return pbvs_velocity(inverse_pbvs(np.asarray(v, np.float64)) @ roll)
+    return make_pose(np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]]), np.zeros(3))
 
 
-def turn_current(batch: dict, k: torch.Tensor, grid: tuple[int, int]) -> dict:
-    """A batch whose current cameras are rolled by -k quarter turns about their optical axes
-    (``k`` [B] integers): exact new pairs, no rendering. The current image is turned
-    (``torch.rot90(current, -k)``: a square image with the principal point at its centre is
-    permuted, not resampled), the label is the PBVS of the rolled pose
-    (:func:`unturn_velocity` of -k), and the ground-truth matches follow the current patches
-    (their landing points in the desired image do not move). Other keys are kept; K is
-    unchanged (a square image, the principal point at the centre)."""
+def turn_desired(batch: dict, k: torch.Tensor, grid: tuple[int, int]) -> dict:
+    """A batch whose desired cameras are rolled by k quarter turns about their optical axes
+    (``k`` [B] integers): exact new pairs, no rendering. The desired image is turned
+    (``torch.rot90(desired, k)``: a square image with the principal point at its centre is
+    permuted, not resampled), the label is the PBVS towards the rolled camera (the inverse of
+    :func:`unturn_velocity`), and the ground-truth landing points move with the desired image
+    (:func:`turn_map`). The current image, its patches and K are unchanged: the current view
+    keeps the upright orientation every training pair has (the camera's image "down" along the
+    meridian, so the far side of a tilted view at the top)."""
     out = dict(batch)
     ks = [int(v) % 4 for v in k.tolist()]
     if not any(ks):
         return out
-    out["current"] = torch.stack([torch.rot90(c, -kk, dims=(-2, -1)) if kk else c for c, kk in zip(batch["current"], ks)])
-    label = batch["label"]
-    out["label"] = torch.stack([torch.from_numpy(unturn_velocity(l.double().numpy(), -kk)).to(l.dtype) if kk else l
-                                for l, kk in zip(label.cpu(), ks)]).to(label.device)
-    if batch.get("match_xy") is not None:
-        from .rope import patch_positions
+    from cnsdata.geometry import inverse_pbvs, pbvs_velocity
 
-        p = patch_positions(*grid)  # [N, 2]
-        rows = []
-        for xy, kk in zip(batch["match_xy"], ks):
-            if not kk:
-                rows.append(xy)
-                continue
-            # patch i of the turned image shows the current image at turn_map(-k) of its centre
-            src = map_points(turn_map(-kk, grid).float()[None], p[None])[0]
-            j = ((src[:, 1] - 0.5).round() * grid[1] + (src[:, 0] - 0.5).round()).long()
-            rows.append(xy[j.to(xy.device)])
-        out["match_xy"] = torch.stack(rows)
+    out["desired"] = torch.stack([torch.rot90(d, kk, dims=(-2, -1)) if kk else d for d, kk in zip(batch["desired"], ks)])
+    label = batch["label"]
+    out["label"] = torch.stack([
+        torch.from_numpy(pbvs_velocity(np.linalg.inv(_roll(kk)) @ inverse_pbvs(l.double().numpy()))).to(l.dtype) if kk else l
+        for l, kk in zip(label.cpu(), ks)]).to(label.device)
+    if batch.get("match_xy") is not None:
+        xy = batch["match_xy"]
+        inv = torch.stack([torch.linalg.inv(turn_map(kk, grid)) for kk in ks]).float()
+        out["match_xy"] = map_points(inv.to(xy.device), xy)  # NaN (not seen) stays NaN
     return out

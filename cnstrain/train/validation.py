@@ -17,14 +17,14 @@ def to_device(batch: dict, device: torch.device) -> dict:
 
 
 def recipe_view(batch: dict, recipe: TrainRecipe) -> dict:
-    """The batch as the recipe's network sees it: with ``train.derotate`` each current camera
-    rolled by the quarter turn nearest the pair's in-plane rotation (:func:`turn_current`)."""
+    """The batch as the recipe's network sees it: with ``train.derotate`` each desired camera
+    rolled by the quarter turn nearest the pair's in-plane rotation (:func:`turn_desired`)."""
     if not recipe.train.derotate:
         return batch
-    from ..model.align import turn_current, turns_from_labels
+    from ..model.align import turn_desired, turns_from_labels
 
     m = recipe.model
-    return turn_current(batch, turns_from_labels(batch["label"]), (m.image_size // m.patch,) * 2)
+    return turn_desired(batch, turns_from_labels(batch["label"]), (m.image_size // m.patch,) * 2)
 
 
 def recipe_loss(out, batch: dict, recipe: TrainRecipe) -> tuple[torch.Tensor, dict]:

@@ -153,9 +153,12 @@ def test_unturn_velocity_is_the_pbvs_of_the_rolled_back_pose():
 
     rng = np.random.default_rng(5)
     for k in range(4):
-        T = make_pose(Rotation.from_rotvec(rng.normal(size=3) * 0.8).as_matrix(), rng.normal(size=3) * 0.3)
-        roll = make_pose(Rotation.from_euler("z", -90.0 * k, degrees=True).as_matrix(), np.zeros(3))
-        np.testing.assert_allclose(unturn_velocity(pbvs_velocity(T @ roll), k), pbvs_velocity(T), atol=1e-9)
+        T_world_des = make_pose(Rotation.from_rotvec(rng.normal(size=3)).as_matrix(), rng.normal(size=3))
+        T_world_cur = make_pose(Rotation.from_rotvec(rng.normal(size=3)).as_matrix(), rng.normal(size=3))
+        rolled = T_world_des @ make_pose(Rotation.from_euler("z", 90.0 * k, degrees=True).as_matrix(), np.zeros(3))
+        towards_rolled = pbvs_velocity(np.linalg.inv(rolled) @ T_world_cur)
+        np.testing.assert_allclose(unturn_velocity(towards_rolled, k), pbvs_velocity(np.linalg.inv(T_world_des) @ T_world_cur),
+                                   atol=1e-9)
 
 
 def test_given_turns_replace_the_search_and_config_refusals():
@@ -241,10 +244,11 @@ def test_the_turn_head_scores_the_four_turns_and_learns_while_given_turns_are_fo
 
 
 @pytest.mark.usefixtures("shared_cache")
-def test_the_policy_takes_quarter_turns_of_the_current_view_out_exactly():
-    """A camera rolled by a quarter turn sees its image turned (rot90); the aligning policy
-    turns it back before the network, so the network sees the same pair, and the velocity it
-    returns is that of the rolled camera: the PBVS of the same estimated pose rolled."""
+def test_the_policy_takes_quarter_turns_of_the_desired_view_out_exactly():
+    """A desired camera rolled by a quarter turn sees its image turned (rot90); the aligning
+    policy finds the turn and turns the image back before the network, so the network sees the
+    same pair, and the velocity it returns is the one towards the rolled camera: the PBVS of the
+    same estimated pose seen from the rolled frame."""
     from pathlib import Path
 
     from scipy.spatial.transform import Rotation
@@ -268,30 +272,31 @@ def test_the_policy_takes_quarter_turns_of_the_current_view_out_exactly():
     with Renderer(128, 128) as r:
         r.load_scene(spec)
         des, cur = r.render(T_des, K).rgb.copy(), r.render(T_cur, K).rgb.copy()
-    velocities = []
+    velocities, turns = [], []
     for j in range(2):
         policy = NeuralPolicy(model, hybrid=False)
-        obs = Observation(np.ascontiguousarray(np.rot90(cur, j)), des, K, 0.8, T_cur, T_des)  # the camera rolled by 90 j deg
+        obs = Observation(cur, np.ascontiguousarray(np.rot90(des, j)), K, 0.8, T_cur, T_des)  # desired camera rolled by 90 j deg
         policy.reset(obs)
         velocities.append(policy.act(obs))
-        assert policy._turns is not None
+        turns.append(int(policy._turns[0]))
+    assert turns[0] != 0 and (turns[0] - turns[1]) % 4 == 1  # the turn was found, and follows the roll
     roll = make_pose(Rotation.from_euler("z", 90.0, degrees=True).as_matrix(), np.zeros(3))
-    want = pbvs_velocity(inverse_pbvs(velocities[0]) @ roll)
+    want = pbvs_velocity(np.linalg.inv(roll) @ inverse_pbvs(velocities[0]))
     np.testing.assert_allclose(velocities[1], want, atol=1e-6)
 
 
 @pytest.mark.usefixtures("shared_cache")
-def test_a_batch_with_its_current_cameras_rolled_is_the_rendered_rolled_pair():
-    """turn_current against the renderer and the ground-truth matches of the rolled camera:
-    the turned image is the rolled camera's render, the label its PBVS, the matches its
-    reprojected ones."""
+def test_a_batch_with_its_desired_cameras_rolled_is_the_rendered_rolled_pair():
+    """turn_desired against the renderer and the ground-truth matches of the rolled desired
+    camera: the turned image is the rolled camera's render, the label the PBVS towards it, the
+    matches the reprojection into it."""
     from scipy.spatial.transform import Rotation
 
     from cnsdata.geometry import Intrinsics, look_at, make_pose, normalized_label, relative_pose
     from cnsdata.geometry.correspondence import coarse_matches
     from cnsdata.sim.render import Renderer
     from cnsdata.sim.scene import SceneConfig, assemble_scene
-    from cnstrain.model.align import turn_current
+    from cnstrain.model.align import turn_desired
 
     spec = assemble_scene(np.random.default_rng(21), "pybullet_data", SceneConfig(min_objects=3), 1.0, "train", "r")
     K = Intrinsics.canonical(64)
@@ -307,15 +312,15 @@ def test_a_batch_with_its_current_cameras_rolled_is_the_rendered_rolled_pair():
                  "label": torch.from_numpy(normalized_label(relative_pose(T_des, T_cur), 1.0)).float()[None],
                  "match_xy": torch.from_numpy(coarse_matches(cur.depth, des.depth, K, K, relative_pose(T_des, T_cur), grid)[0])[None]}
         for k in (1, 2, 3):
-            T_rolled = T_cur @ make_pose(Rotation.from_euler("z", -90.0 * k, degrees=True).as_matrix(), np.zeros(3))
+            T_rolled = T_des @ make_pose(Rotation.from_euler("z", 90.0 * k, degrees=True).as_matrix(), np.zeros(3))
             rolled = r.render(T_rolled, K, depth=True)
-            got = turn_current(batch, torch.tensor([k]), grid)
-            assert float((got["current"][0].float() - torch.from_numpy(rolled.rgb.copy()).permute(2, 0, 1).float()).abs().mean()) < 1.0
-            want = normalized_label(relative_pose(T_des, T_rolled), 1.0)
+            got = turn_desired(batch, torch.tensor([k]), grid)
+            assert float((got["desired"][0].float() - torch.from_numpy(rolled.rgb.copy()).permute(2, 0, 1).float()).abs().mean()) < 1.0
+            want = normalized_label(relative_pose(T_rolled, T_cur), 1.0)
             np.testing.assert_allclose(got["label"][0].numpy(), want, atol=1e-5)
-            truth = coarse_matches(rolled.depth, des.depth, K, K, relative_pose(T_des, T_rolled), grid)[0]
+            truth = coarse_matches(cur.depth, rolled.depth, K, K, relative_pose(T_rolled, T_cur), grid)[0]
             seen = np.isfinite(truth).all(-1) & np.isfinite(got["match_xy"][0].numpy()).all(-1)
             assert seen.sum() >= 8
             err = np.abs(got["match_xy"][0].numpy()[seen] - truth[seen]).max(axis=1)
             assert np.median(err) < 0.01 and (err < 0.05).mean() >= 0.9  # a depth edge may rasterise apart
-            assert torch.equal(got["desired"], batch["desired"])
+            assert torch.equal(got["current"], batch["current"])

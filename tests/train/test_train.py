@@ -481,10 +481,10 @@ def test_binned_table_partitions_the_validation_pairs(depth_dataset):
 
 def test_derotate_trains_and_validates_on_the_rolled_pairs(depth_dataset, tmp_path):
     """train.derotate: every batch the network sees (training and validation) is the batch with
-    each current camera rolled by its pair's quarter turn (turn_current of turns_from_labels),
+    each desired camera rolled by its pair's quarter turn (turn_desired of turns_from_labels),
     so the validation of a derotating recipe is that of the plain recipe on the rolled batches."""
     from cnstrain.model import CNSNet
-    from cnstrain.model.align import turn_current, turns_from_labels
+    from cnstrain.model.align import turn_desired, turns_from_labels
     from cnstrain.train import Streams, validation_loss
     from cnstrain.train.validation import recipe_view
 
@@ -498,7 +498,7 @@ def test_derotate_trains_and_validates_on_the_rolled_pairs(depth_dataset, tmp_pa
     def turned_iter():
         for b in Streams(plain, 0, 1).val_iter():
             grid = (plain.model.image_size // plain.model.patch,) * 2
-            yield turn_current(b, turns_from_labels(b["label"]), grid)
+            yield turn_desired(b, turns_from_labels(b["label"]), grid)
 
     want = validation_loss(model, turned_iter, plain, torch.device("cpu"))
     assert got["val_loss_dir"] == pytest.approx(want["val_loss_dir"], abs=1e-6)
