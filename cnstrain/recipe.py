@@ -184,6 +184,11 @@ class TrainConfig:
     from 1 at step 0 to 0 here (a pure function of the step, so resumption stays exact; needs
     ground-truth matches, i.e. depth in the data). The matching loss always trains the learned
     S, and validation never mixes. 0: off."""
+    label_turns: bool = optional_key(False)
+    """With ``model.align_passes``: the alignment starts from the quarter turn nearest each
+    pair's true in-plane rotation (cnstrain.model.align.turns_from_labels) instead of searching
+    the four: one coarse pass instead of four a step, and the matcher learns on the pairs as a
+    closed loop that tracks the turn hands them over. Validation still searches."""
     derotate: bool = optional_key(False)
     """Roll each pair's desired camera by the quarter turn nearest its in-plane rotation before
     the network sees it (cnstrain.model.align.turn_desired: the desired image turned, the label
@@ -204,6 +209,8 @@ class TrainConfig:
                 raise ValueError(f"train.{name} must be at least 1, got {getattr(self, name)}")
         if self.teacher_matches_steps < 0:
             raise ValueError(f"train.teacher_matches_steps must be >= 0, got {self.teacher_matches_steps}")
+        if not isinstance(self.label_turns, bool):
+            raise ValueError(f"train.label_turns must be true or false, got {self.label_turns!r}")
         if not isinstance(self.derotate, bool):
             raise ValueError(f"train.derotate must be true or false, got {self.derotate!r}")
         if self.val_every < 0 or self.seed < 0 or self.threads < 0:
@@ -268,6 +275,8 @@ class TrainRecipe:
                 raise ValueError(f"train.freeze / train.init_modules: {name!r} is not a module of this model ({', '.join(modules)})")
         if (self.loss.refine > 0 or self.loss.visibility > 0) and not self.model.refine:
             raise ValueError("loss.refine and loss.visibility need model.refine = true")
+        if self.train.label_turns and not self.model.align_passes:
+            raise ValueError("train.label_turns needs model.align_passes >= 1")
         if self.loss.turn > 0 and not self.model.turn_head:
             raise ValueError("loss.turn needs model.turn_head = true")
         if self.loss.certainty > 0 and not self.model.match_certainty:

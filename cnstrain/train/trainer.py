@@ -222,7 +222,7 @@ class Trainer:
             with ctx:
                 with autocast_for(recipe, self.device):
                     extra = {}
-                    if recipe.model.turn_head and recipe.loss.turn > 0:  # the search follows the true turn
+                    if (recipe.model.turn_head and recipe.loss.turn > 0) or recipe.train.label_turns:  # the true turn
                         from ..model.align import turns_from_labels
 
                         extra["turns"] = turns_from_labels(batch["label"])
