@@ -17,6 +17,7 @@ COMMANDS = [
     ("val", "cnstrain.val", "a recipe's validation loss for saved weights"),
     ("export", "cnstrain.export", "a trained policy as a small folder: fp16 weights, recipe, card"),
     ("dagger", "cnstrain.dagger", "collect DAgger shards by rolling out a training run's policy"),
+    ("chain", "cnstrain.chain", "run the steps that make a policy (data, stages, DAgger, export, evals), skipping done ones"),
 ]
 
 

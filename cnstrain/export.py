@@ -119,15 +119,43 @@ def closed_loop_entries(results: list[str]) -> list[dict]:
     return closed
 
 
+def _source_card(run: Path) -> dict | None:
+    """The card of an exported policy folder being exported again (None for a training run)."""
+    p = run / "card.json"
+    if (run / "metrics.jsonl").is_file() or not p.is_file():
+        return None
+    try:
+        return json.loads(p.read_text())
+    except (OSError, ValueError) as e:
+        raise UserError(f"card.json is not readable JSON ({e})", p) from None
+
+
+def chain_entry(chain: str | Path) -> dict:
+    """The card's ``chain``: the chain recipe that makes the policy and its steps (kind, recipe,
+    output), so the model card can name the data recipes and stages."""
+    from .chain import build_steps, load_chain_recipe
+
+    steps = build_steps(load_chain_recipe(chain), chain)
+    return {"recipe": str(chain), "steps": [{"step": s.name, "kind": s.kind, "recipe": s.recipe, "out": s.output}
+                                            for s in steps]}
+
+
 def export_policy(run: str | Path, out: str | Path, results: list[str] = (), half: bool = True, arrive: float = 0.0,
-                  kalman: tuple[float, float] | None = None, model_settings: list[str] = ()) -> Path:
-    """Write the run's latest weights (fp16 unless ``half`` is False), its recipe and a card.
+                  kalman: tuple[float, float] | None = None, model_settings: list[str] = (), baselines: list[str] = (),
+                  about: str = "", limits: list[str] = (), chain: str | Path | None = None) -> Path:
+    """Write the run's latest weights (fp16 unless ``half`` is False), its recipe, a card and
+    the model card (README.md, :mod:`cnstrain.model_card`).
+
     The card also says how the policy is meant to run (:class:`cnstrain.policy.CardSettings`,
     what ``cnstrain eval`` applies unless told otherwise): ``arrive`` (> 0), its arrival
     threshold (``cnstrain val --arrival`` suggests one; also read by
     :meth:`cnstrain.policy.NeuralPolicy.from_checkpoint`), and ``kalman`` (q, r), the loop's
     Kalman smoothing of its command. ``model_settings`` (``KEY=VALUE``) change model config keys
-    that leave the weights as they are (:func:`with_model_settings`); the card lists them."""
+    that leave the weights as they are (:func:`with_model_settings`); the card lists them.
+    ``results`` and ``baselines`` are ``cnstrain eval`` folders of this policy and of what it
+    is compared with; ``about``, ``limits`` and ``chain`` (the chain recipe that makes it) are
+    the model card's text. Exporting an exported policy folder again carries its provenance
+    over, and its closed-loop rows and text unless new ones (or new model settings) are given."""
     import torch
 
     from cnsdata.config import recipe_hash
@@ -135,6 +163,7 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
     from .checkpoint import model_file
     from .model import load_model
     from .model.serialization import save_model
+    from .model_card import model_card
     from .train import read_metrics
 
     run, out = Path(run), Path(out)
@@ -143,18 +172,17 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
     if not rj.is_file():
         raise UserError("not a training run (no recipe.json)", run)
     recipe = json.loads(rj.read_text())
+    src = _source_card(run)
     model = with_model_settings(load_model(weights), list(model_settings), run)
     if half:
         model = model.to(torch.float16)
-    out.mkdir(parents=True, exist_ok=True)
-    save_model(model, out / "model.safetensors")
-    rows = read_metrics(run)
+    rows = read_metrics(run) if src is None else []
     val = [r for r in rows if "val_loss" in r]
-    closed = closed_loop_entries(results)
     card = {
         "name": recipe.get("name"),
         "weights": "model.safetensors",
         "weights_dtype": "float16" if half else "float32",
+        "parameters": sum(p.numel() for p in model.parameters()),
         "source_run": str(run),
         "source_weights": str(weights),
         "step": max((r["step"] for r in rows), default=0),
@@ -162,29 +190,41 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
         "validation": val[-1] if val else None,
         "data": _data_sources(recipe),
         "stages": _stages(recipe),
-        "closed_loop": closed,
+        "closed_loop": closed_loop_entries(results),
+        "baselines": closed_loop_entries(baselines),
     }
-    source_card = run / "card.json"
-    if not rows and source_card.is_file():
-        # an exported policy exported again (other settings): its provenance carries over
-        try:
-            src = json.loads(source_card.read_text())
-        except (OSError, ValueError) as e:
-            raise UserError(f"card.json is not readable JSON ({e})", source_card) from None
+    if src is not None:  # an exported policy exported again (other settings): its provenance carries over
+        new_settings = [m for m in model_settings if m not in src.get("model_settings", [])]
         card.update(derived_from=str(run), step=src.get("step", 0), source_run=src.get("source_run", str(run)),
                     source_weights=src.get("source_weights", str(weights)))
-        if not model_settings:
+        card.update({k: src[k] for k in ("data", "stages") if k in src})
+        if not new_settings:  # it runs as before: what was measured of it still holds
             card["validation"] = src.get("validation")
-        if src.get("model_settings"):
-            model_settings = list(src["model_settings"]) + [m for m in model_settings if m not in src["model_settings"]]
+            for key in ("closed_loop", "baselines"):
+                card[key] = card[key] or src.get(key, [])
+        about, limits = about or src.get("about", ""), list(limits) or src.get("limits", [])
+        chain_card = src.get("chain")
+        model_settings = list(src.get("model_settings", [])) + new_settings
+    else:
+        chain_card = None
     if arrive:
         card["arrive"] = float(arrive)
     if kalman is not None:
         card["kalman"] = {"q": float(kalman[0]), "r": float(kalman[1])}
     if model_settings:
         card["model_settings"] = list(model_settings)
+    if about:
+        card["about"] = about
+    if limits:
+        card["limits"] = list(limits)
+    chain_card = chain_entry(chain) if chain else chain_card
+    if chain_card:
+        card["chain"] = chain_card
+    out.mkdir(parents=True, exist_ok=True)
+    save_model(model, out / "model.safetensors")
     atomic_write_bytes(out / "recipe.json", (json.dumps(recipe, indent=1, sort_keys=True) + "\n").encode())
     atomic_write_bytes(out / "card.json", (json.dumps(card, indent=1, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(out / "README.md", model_card(card, recipe, str(out)).encode())
     return out
 
 
@@ -204,6 +244,13 @@ def configure_parser(p) -> None:
                         "repeatable, listed in card.json")
     p.add_argument("--kalman-q", type=float, default=1.0, help="with --kalman: its process noise (default 1)")
     p.add_argument("--kalman-r", type=float, default=1e-3, help="with --kalman: its measurement noise (default 1e-3)")
+    p.add_argument("--baselines", nargs="*", default=[], metavar="DIR",
+                   help="cnstrain eval output folders of the baselines, beside the policy's rows in the model card")
+    p.add_argument("--about", default="", metavar="TEXT", help="what the policy is, for the model card (README.md)")
+    p.add_argument("--limit", action="append", default=[], metavar="TEXT",
+                   help="where the policy fails, for the model card; repeatable")
+    p.add_argument("--chain", default=None, metavar="RECIPE", help="the chain recipe that makes the policy "
+                   "(cnstrain chain adds it), named in the model card with its data recipes and stages")
 
 
 def run(args) -> int:
@@ -213,6 +260,7 @@ def run(args) -> int:
         raise UserError(f"--kalman-q and --kalman-r must be positive, got {args.kalman_q} and {args.kalman_r}")
     kalman = (args.kalman_q, args.kalman_r) if args.kalman else None
     out = export_policy(args.run, args.out, args.results, half=not args.fp32, arrive=args.arrive, kalman=kalman,
-                        model_settings=args.model)
-    print(f"cnstrain export: wrote {out}/model.safetensors, recipe.json and card.json")
+                        model_settings=args.model, baselines=args.baselines, about=args.about, limits=args.limit,
+                        chain=args.chain)
+    print(f"cnstrain export: wrote {out}/model.safetensors, recipe.json, card.json and README.md")
     return 0

@@ -241,6 +241,14 @@ def shard_name(worker: int, k: int) -> str:
     return f"dagger-w{worker:02d}-{k:06d}.mcap"
 
 
+def dagger_manifest_recipe(recipe: DataRecipe, settings: DaggerSettings) -> dict:
+    """The recipe a DAgger dataset's manifest holds (and hashes): the data recipe with its
+    ``dagger`` table."""
+    d = recipe.to_dict()
+    d["dagger"] = dataclasses.asdict(settings)
+    return d
+
+
 def ensure_manifest(out_dir: Path, recipe: DataRecipe, settings: DaggerSettings) -> None:
     """Create the DAgger dataset's (empty) manifest unless it exists: the recipe with its
     ``dagger`` table, library versions, git revision and renderer (under the dataset's lock)."""
@@ -249,8 +257,7 @@ def ensure_manifest(out_dir: Path, recipe: DataRecipe, settings: DaggerSettings)
     with locked(out_dir):
         if manifest_path(out_dir).exists():
             return
-        d = recipe.to_dict()
-        d["dagger"] = dataclasses.asdict(settings)
+        d = dagger_manifest_recipe(recipe, settings)
         write_manifest(
             out_dir,
             Manifest(kind="dagger", recipe=d, recipe_hash=recipe_hash(d), versions=library_versions(),

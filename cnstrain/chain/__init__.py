@@ -1,0 +1,29 @@
+"""``cnstrain chain RECIPE [--dry-run]``: the steps that make a policy, run in order.
+
+A chain recipe (``recipes/chains/*.toml``, :mod:`cnstrain.chain.recipe`) lists the data builds,
+training stages, DAgger rounds, exports and evaluations of a policy. Each step runs as its
+ordinary command (:mod:`cnstrain.chain.steps` knows their command lines, outputs and
+completeness), so each stays resumable and deterministic; :mod:`cnstrain.chain.runner` skips a
+step whose output is complete for the same inputs (decided from the recipes' hashes and the
+keys of the steps before it, not from timestamps), so the same command after an interruption
+goes on where it stopped. One progress line a step with its wall time, a summary table at the
+end (also ``runs/chains/NAME/summary.md``); a failing step stops the chain with one line
+naming it and its log. See docs/training.md, "Chains".
+"""
+
+from __future__ import annotations
+
+from .recipe import ChainRecipe, load_chain_recipe
+from .runner import Chain, run_chain
+from .steps import Step, build_steps
+
+__all__ = ["Chain", "ChainRecipe", "Step", "build_steps", "configure_parser", "load_chain_recipe", "run", "run_chain"]
+
+
+def configure_parser(p) -> None:
+    p.add_argument("recipe", help="chain recipe (TOML), e.g. recipes/chains/tiny.toml")
+    p.add_argument("--dry-run", action="store_true", help="print the steps' commands (and which are done) without running")
+
+
+def run(args) -> int:
+    return run_chain(args.recipe, dry_run=args.dry_run)
