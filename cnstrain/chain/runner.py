@@ -258,7 +258,7 @@ def summary_table(outcomes: list[Outcome]) -> str:
 def run_chain(path: str | Path, dry_run: bool = False) -> int:
     chain = Chain(path)
     if not dry_run:
-        print(f"cnstrain chain: {chain.recipe.name}, {len(chain.steps)} step{"s" * (len(chain.steps) != 1)}; records and logs in {chain.state}",
+        print(f"cnstrain chain: {chain.recipe.name}, {len(chain.steps)} step{'s' * (len(chain.steps) != 1)}; records and logs in {chain.state}",
               flush=True)
     previous = signal.signal(signal.SIGTERM, _terminated)
     try:
