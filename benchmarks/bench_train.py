@@ -2,7 +2,7 @@
 AdamW) for the cpu recipe's network, fp32 against bf16 autocast, on this CPU (and fp16 with a
 grad scaler on a GPU when one is there).
 
-Run: .venv/bin/python benchmarks/bench_train.py [--recipe recipes/train/cpu-P.toml] [--steps 10]
+Run: .venv/bin/python benchmarks/bench_train.py [--recipe recipes/experiments/train/cpu-P.toml] [--steps 10]
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ def measure(recipe, amp: str, device: str, steps: int, batch: int) -> float:
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--recipe", default="recipes/train/cpu-P.toml")
+    ap.add_argument("--recipe", default="recipes/experiments/train/cpu-P.toml")
     ap.add_argument("--steps", type=int, default=10)
     a = ap.parse_args()
     r = load_train_recipe(a.recipe)

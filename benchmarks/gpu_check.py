@@ -90,9 +90,9 @@ REALTIME_FPS = {"camera 30 FPS": 30.0, "benchmark loop 50 Hz": 50.0}
 MARKER_TOLERANCE_PX = 0.5
 NETWORKS = {
     # name: (recipe, frozen ViT-B/16 backbone with random weights instead of the small ViT)
-    "cpu-P": ("recipes/train/cpu-P.toml", False),
-    "paper-P": ("recipes/train/paper-P.toml", False),
-    "paper-P+ViT-B/16": ("recipes/train/paper-P.toml", True),
+    "cpu-P": ("recipes/experiments/train/cpu-P.toml", False),
+    "paper-P": ("recipes/experiments/train/paper-P.toml", False),
+    "paper-P+ViT-B/16": ("recipes/experiments/train/paper-P.toml", True),
 }
 # The quick fit uses a network small enough for seconds on a CPU (32 px, 2 x 2 patches).
 QUICK_FIT_NET = [
@@ -1431,11 +1431,11 @@ def section_datagen(run: Runner, sec: Section):
     plan, r = run.plan, sec.results
     workers = plan.datagen_workers or os.cpu_count() or 1
     per_worker, sps = plan.datagen_shards_per_worker, plan.datagen_samples_per_shard
-    recipe_path = ROOT / "recipes/data/paper.toml"
+    recipe_path = ROOT / "recipes/experiments/data/paper.toml"
     paper = load_data_recipe(recipe_path)
     paper_pairs = paper.output.num_shards * paper.output.samples_per_shard
     s = plan.datagen_size
-    r.update(recipe="recipes/data/paper.toml", px=s, workers=workers, samples_per_shard=sps,
+    r.update(recipe="recipes/experiments/data/paper.toml", px=s, workers=workers, samples_per_shard=sps,
              shards_per_worker=per_worker, paper_pairs=paper_pairs,
              what="one process per core, each a ShardBuilder (scene assembly, rendering, labels, jpeg, MCAP), "
                   "as `cnsdata generate --workers N` runs them; start-up excluded from the steady rate")

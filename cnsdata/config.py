@@ -58,7 +58,9 @@ def _convert(value: Any, tp, key: str, source) -> Any:
             try:
                 return _convert(value, arg, key, source)
             except ConfigError as exc:
-                errors.append(str(exc))
+                errors.append(exc)
+        if len(errors) == 1:  # Optional[X]: what X expects
+            raise errors[0]
         raise ConfigError(f"key '{key}': expected {_type_name(tp)}, got {value!r}", source)
     if origin is Literal:
         choices = get_args(tp)

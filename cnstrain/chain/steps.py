@@ -214,7 +214,12 @@ def build_steps(chain: ChainRecipe, chain_path: str | Path) -> list[Step]:
     steps: list[Step] = []
     for i, spec in enumerate(chain.steps, 1):
         kind = kind_of(spec)
-        fields = BUILDERS[kind](spec, _Where(i, path))
+        try:
+            fields = BUILDERS[kind](spec, _Where(i, path))
+        except UserError as exc:  # in the step's own recipe: say which step reads it
+            if exc.path == str(path):
+                raise
+            raise ConfigError(f"steps[{i}]: {exc}", path) from None
         output = fields["output"]
         name = spec.name or _default_name(kind, output)
         if not NAME.fullmatch(name):

@@ -140,7 +140,7 @@ def test_cnsdata_imports_and_runs_without_torch(tmp_path):
 
 def test_help_lists_the_sub_commands():
     for prog, names in (("cnsdata", ["catalog", "generate", "validate", "inspect", "export-usd", "dagger", "preview"]),
-                        ("cnstrain", ["fit", "ablate", "eval", "dagger"])):
+                        ("cnstrain", ["fit", "ablate", "eval", "dagger", "val", "export", "chain"])):
         r = subprocess.run([sys.executable, "-m", prog, "--help"], capture_output=True, text=True)
         assert r.returncode == 0
         for n in names:

@@ -4,6 +4,7 @@ one line that names the file, never another exception or a traceback.
 
 Seeded: the same mutations every run; a failure prints the seed's mutation to reproduce."""
 
+import os
 import random
 import shutil
 from pathlib import Path
@@ -14,18 +15,34 @@ from cnsdata.dataset.dagger import load_dagger_recipe
 from cnsdata.dataset.recipe import load_data_recipe
 from cnsdata.errors import UserError
 from cnstrain.ablate import load_ablation
+from cnstrain.chain import build_steps, load_chain_recipe
 from cnstrain.evaluate.bench import load_bench_recipe
 from cnstrain.recipe import load_train_recipe
 
 ROOT = Path(__file__).resolve().parents[2]
 SEED = 20240611
-MUTATIONS_PER_FILE = 4  # 37 shipped recipes: about 150 mutations
+MUTATIONS_PER_FILE = 4  # 58 recipes: about 230 mutations
+
+
+def load_chain(path):
+    """What ``cnstrain chain`` reads: the chain recipe and every step's own recipe. Its paths are
+    as typed at the repository root."""
+    cwd = os.getcwd()
+    os.chdir(ROOT)
+    try:
+        return build_steps(load_chain_recipe(path), path)
+    finally:
+        os.chdir(cwd)
+
 
 LOADERS = {  # recipes/<folder>: the loaders of the commands that read them
     "data": (load_data_recipe, load_dagger_recipe),  # generate, preview; dagger
     "train": (load_train_recipe,),  # fit, val
+    "experiments/data": (load_data_recipe, load_dagger_recipe),
+    "experiments/train": (load_train_recipe,),
     "bench": (load_bench_recipe,),  # eval --bench, eval --build
     "ablations": (load_ablation,),  # ablate
+    "chains": (load_chain,),  # chain
 }
 
 WRONG_VALUES = ['"text"', "1", "-3", "0", "0.5", "1e400", "nan", "-inf", "true", "[]", "[1, 2, 3]", '["a", 1]',
