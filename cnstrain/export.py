@@ -195,8 +195,11 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
     }
     if src is not None:  # an exported policy exported again (other settings): its provenance carries over
         new_settings = [m for m in model_settings if m not in src.get("model_settings", [])]
-        card.update(derived_from=str(run), step=src.get("step", 0), source_run=src.get("source_run", str(run)),
+        card.update(step=src.get("step", 0), source_run=src.get("source_run", str(run)),
                     source_weights=src.get("source_weights", str(weights)))
+        derived = src.get("derived_from") if run.resolve() == out.resolve() else str(run)  # in place: as it was
+        if derived:
+            card["derived_from"] = derived
         card.update({k: src[k] for k in ("data", "stages") if k in src})
         if not new_settings:  # it runs as before: what was measured of it still holds
             card["validation"] = src.get("validation")

@@ -407,6 +407,45 @@ def test_export_writes_a_loadable_half_size_policy_with_its_card(dataset, tmp_pa
         NeuralPolicy.from_checkpoint(with_arrive)
 
 
+def test_export_writes_the_model_card_from_the_card(dataset, tmp_path, monkeypatch):
+    import json
+
+    from cnstrain.evaluate import evaluate_policy
+    from cnstrain.evaluate.bench import BenchCamera, BenchRecipe, build_benchmark
+    from cnstrain.export import export_policy
+    from cnstrain.model_card import model_card
+
+    run = tmp_path / "run"
+    fit(load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "train.checkpoint_every=2")), run, progress=False)
+    bench = build_benchmark(BenchRecipe(name="t-card", seed=3, episodes=2, camera=BenchCamera(32, 32)))
+    evaluate_policy("pbvs-oracle", bench, tmp_path / "mine", workers=1, plots=False, label="as-if-mine")
+    evaluate_policy("pbvs-oracle", bench, tmp_path / "base", workers=1, plots=False)
+    mine = json.loads((tmp_path / "mine/results.json").read_text())["summary"]
+    monkeypatch.chdir(ROOT)  # the chain recipe's paths are as typed at the repository root
+    out = export_policy(run, tmp_path / "policy", results=[str(tmp_path / "mine")], baselines=[str(tmp_path / "base")],
+                        kalman=(1.0, 1e-3), about="A policy for this test.", limits=["Fails everywhere.", "Slow."],
+                        chain="recipes/chains/tiny.toml")
+    readme = (out / "README.md").read_text()
+    te, re = mine["te_mm"]["success"]["mean"], mine["re_deg"]["success"]["mean"]
+    assert f"| `t-card` | {mine['successes']}/2, {te:.2f} mm, {re:.2f} deg | {mine['successes']}/2, " in readme
+    assert "| set | this policy | pbvs-oracle |" in readme
+    assert "A policy for this test." in readme and "- Fails everywhere.\n- Slow." in readme
+    assert "`cnstrain chain recipes/chains/tiny.toml`" in readme and "- `recipes/train/tiny-P-round2.toml`" in readme
+    assert "Kalman smoothing of its command (q 1, r 0.001)" in readme and "No pretrained part" in readme
+    card = json.loads((out / "card.json").read_text())
+    assert readme == model_card(card, json.loads((out / "recipe.json").read_text()), str(out))
+    # Exported again in place: the card's rows and text carry over and the model card comes out the same.
+    export_policy(out, out, kalman=(1.0, 1e-3))
+    assert (out / "README.md").read_text() == readme
+    assert json.loads((out / "card.json").read_text())["closed_loop"] == card["closed_loop"]
+    # With new settings of how it runs, what was measured of it no longer holds.
+    searched = export_policy(out, tmp_path / "searched", model_settings=["rotation_search=true"])
+    assert "Not evaluated in closed loop yet" in (searched / "README.md").read_text()
+    pretrained = model_card(card, {"model": {"pretrained_backbone": "w/vit.safetensors", "pretrained_kind": "timm-vit-b16"}},
+                            "p")
+    assert "`w/vit.safetensors`" in pretrained and "licence of that file's source" in pretrained
+
+
 def test_match_oracle_table_against_a_direct_computation(depth_dataset, tmp_path):
     """cnstrain val --match-oracle: the trained controller's direction term on the network's own
     refined matches equals the validation's, and on the exact matches (where seen) what the
