@@ -5,7 +5,9 @@ BIN    := $(VENV)/bin
 PIP    := $(BIN)/python -m pip install --constraint constraints.txt
 DEMO   ?= demo
 
-.PHONY: demo test install install-test clean-demo
+CHAIN  ?= recipes/chains/cpu-P-near-error-short-plane.toml
+
+.PHONY: demo test install install-test clean-demo reproduce
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -30,6 +32,11 @@ demo: install
 test: install-test
 	$(BIN)/python -m pytest -q -m "not slow"; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: no tests were collected" >&2; exit 1; fi; exit $$rc
+
+# The shipped policy from nothing (data, stages, DAgger, export, evaluations; docs/results.md):
+# each step is skipped once done, so the same command after an interruption goes on.
+reproduce: install
+	$(BIN)/cnstrain chain $(CHAIN)
 
 clean-demo:
 	rm -rf $(DEMO)

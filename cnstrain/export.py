@@ -103,20 +103,12 @@ def with_model_settings(model, settings: list[str], where: Path):
 
 
 def closed_loop_entries(results: list[str]) -> list[dict]:
-    """The card's ``closed_loop`` rows from ``cnstrain eval`` output directories: set, label,
-    successes of episodes, TE and RE over the successes. A directory without results.json is a
-    UserError naming it."""
-    closed = []
-    for d in results:
-        p = Path(d) / "results.json"
-        if not p.is_file():
-            raise UserError("no results.json here (not a cnstrain eval output directory)", d)
-        res = json.loads(p.read_text())
-        s = res["summary"]
-        closed.append({"bench": res["bench"]["name"], "label": res["label"], "successes": s["successes"],
-                       "episodes": s["episodes"], "te_mm_success": s["te_mm"]["success"],
-                       "re_deg_success": s["re_deg"]["success"]})
-    return closed
+    """The card's ``closed_loop`` rows from ``cnstrain eval`` output directories
+    (:func:`cnstrain.evaluate.report.summary_entry`); one without results.json is a UserError
+    naming it."""
+    from .evaluate.report import read_results, summary_entry
+
+    return [summary_entry(read_results(d)) for d in results]
 
 
 def _source_card(run: Path) -> dict | None:

@@ -9,20 +9,7 @@ again (``cnstrain export DIR --out DIR``) rewrites it from the card.
 
 from __future__ import annotations
 
-
-def _num(x: float) -> str:
-    return f"{x:.2f}" if abs(x) < 10 else f"{x:.1f}"
-
-
-def result_cell(entry: dict | None) -> str:
-    """'20/20, 5.9 mm, 0.44 deg' (TE and RE over the successful episodes) or 'not run'."""
-    if entry is None:
-        return "not run"
-    te, re = entry.get("te_mm_success") or {}, entry.get("re_deg_success") or {}
-    sr = f"{entry['successes']}/{entry['episodes']}"
-    if not te.get("n"):
-        return sr
-    return f"{sr}, {_num(te['mean'])} mm, {_num(re['mean'])} deg"
+from .evaluate.report import result_cell
 
 
 def _results(card: dict) -> list[str]:

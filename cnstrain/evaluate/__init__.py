@@ -5,6 +5,7 @@
     cnstrain eval --policy POLICY --bench BENCH --out DIR      # evaluate, write DIR/results.*
     cnstrain eval --build recipes/bench/*.toml --out manifests/benchmarks   # (re)build manifests
     cnstrain eval --table DIR [DIR ...]                         # one paper-format table
+    cnstrain eval --table results/*/* --by-set                  # a row a policy, a column a set
 
 POLICY is a baseline name (pbvs-oracle, canonical-oracle, sift-pbvs, orb-pbvs, sift-ibvs,
 orb-ibvs), a training run directory, a checkpoint folder or a model.safetensors file. BENCH is
@@ -21,8 +22,8 @@ from pathlib import Path
 from cnsdata.config import add_set_argument
 from cnsdata.errors import UserError
 
-from .bench import (Benchmark, BenchRecipe, Episode, LoopConfig, build_benchmark, load_bench_recipe,
-                    load_benchmark, read_manifest, write_manifest)
+from .bench import (DEFAULT_MANIFEST_DIR, Benchmark, BenchRecipe, Episode, LoopConfig, build_benchmark,
+                    load_bench_recipe, load_benchmark, read_manifest, write_manifest)
 from .loop import EpisodeResult, run_episode
 from .policies import NAMES, PolicySpec, build_policy, make_spec
 
@@ -61,6 +62,8 @@ def configure_parser(p) -> None:
     p.add_argument("--build", nargs="+", metavar="RECIPE", help="build benchmark manifests from bench recipes")
     add_set_argument(p)  # bench recipe values (--bench RECIPE.toml, --build)
     p.add_argument("--table", nargs="+", metavar="DIR", help="print one table of several eval output directories")
+    p.add_argument("--by-set", action="store_true",
+                   help="with --table: one row a policy, one column a benchmark set (every committed manifest)")
 
 
 def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path | None = None, workers: int = 2,
@@ -110,10 +113,11 @@ def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path 
 
 
 def run(args) -> int:
-    from .report import combined_table, pm, sr_text
+    from .report import combined_table, pm, sets_table, sr_text
 
     if args.table:
-        print(combined_table(args.table), end="")
+        sets = sorted(p.stem for p in DEFAULT_MANIFEST_DIR.glob("*.json"))
+        print(sets_table(args.table, sets) if args.by_set else combined_table(args.table), end="")
         return 0
     if args.build:
         if not args.out:

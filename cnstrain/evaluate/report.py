@@ -172,17 +172,64 @@ def write_outputs(out_dir: str | Path, res: dict, results: list[EpisodeResult], 
     return out
 
 
+def read_results(d: str | Path) -> dict:
+    """An eval output directory's results.json; a missing or malformed one is a UserError."""
+    p = Path(d) / "results.json"
+    if not p.is_file():
+        raise UserError("no results.json here (not a cnstrain eval output directory)", d)
+    try:
+        res = json.loads(p.read_text())
+        res["summary"]["successes"], res["bench"]["name"], res["label"]
+        return res
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise UserError(f"malformed results.json ({type(exc).__name__})", p) from None
+
+
+def summary_entry(res: dict) -> dict:
+    """A results.json in brief (a policy card's closed-loop row): set, label, successes of
+    episodes, TE and RE over the successes."""
+    s = res["summary"]
+    return {"bench": res["bench"]["name"], "label": res["label"], "successes": s["successes"],
+            "episodes": s["episodes"], "te_mm_success": s["te_mm"]["success"], "re_deg_success": s["re_deg"]["success"]}
+
+
+def _num(x: float) -> str:
+    return f"{x:.2f}" if abs(x) < 10 else f"{x:.1f}"
+
+
+def result_cell(entry: dict | None, units: bool = True) -> str:
+    """'20/20, 5.90 mm, 0.44 deg' (TE and RE over the successful episodes; without ``units``
+    '20/20, 5.90, 0.44'), the SR alone when none succeeded, or 'not run'."""
+    if entry is None:
+        return "not run"
+    te, re = entry.get("te_mm_success") or {}, entry.get("re_deg_success") or {}
+    sr = f"{entry['successes']}/{entry['episodes']}"
+    if not te.get("n"):
+        return sr
+    mm, deg = (" mm", " deg") if units else ("", "")
+    return f"{sr}, {_num(te['mean'])}{mm}, {_num(re['mean'])}{deg}"
+
+
 def combined_table(dirs: list[str]) -> str:
     """The paper-format table of several eval output directories (one row each)."""
     rows = [TABLE_HEADER.replace("| Configuration |", "| Configuration | Set |").replace("|---|", "|---|---|", 1)]
     for d in dirs:
-        p = Path(d) / "results.json"
-        if not p.is_file():
-            raise UserError("no results.json here (not a cnstrain eval output directory)", d)
-        try:
-            res = json.loads(p.read_text())
-            row = table_row(res)
-        except (json.JSONDecodeError, KeyError, TypeError) as exc:
-            raise UserError(f"malformed results.json ({type(exc).__name__})", p) from None
-        rows.append(row.replace(f"| {res['label']} |", f"| {res['label']} | {res['bench']['name']} |", 1))
+        res = read_results(d)
+        rows.append(table_row(res).replace(f"| {res['label']} |", f"| {res['label']} | {res['bench']['name']} |", 1))
+    return "".join(rows)
+
+
+def sets_table(dirs: list[str], sets: list[str]) -> str:
+    """One row a policy (label), one column a benchmark set: 'SR, TE (mm), RE (deg)' of each
+    eval output directory, 'not run' where a policy has none for a set."""
+    entries = [summary_entry(read_results(d)) for d in dirs]
+    labels = list(dict.fromkeys(e["label"] for e in entries))
+    extra = [b for b in dict.fromkeys(e["bench"] for e in entries) if b not in sets]
+    cols = list(sets) + extra
+    rows = ["| policy | " + " | ".join(f"`{c.removeprefix('sim-v1-')}`" for c in cols) + " |\n",
+            "|---|" + "---|" * len(cols) + "\n"]
+    for lab in labels:
+        cells = [result_cell(next((e for e in entries if e["label"] == lab and e["bench"] == c), None), units=False)
+                 for c in cols]
+        rows.append(f"| {lab} | " + " | ".join(cells) + " |\n")
     return "".join(rows)

@@ -3,6 +3,7 @@ user errors are one line and exit 2, POLICY paths resolve to the latest complete
 and a (tiny, untrained) neural policy runs through the same loop."""
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -13,6 +14,7 @@ from cnstrain.evaluate import evaluate_policy
 from cnstrain.evaluate.bench import BenchCamera, BenchRecipe, LoopConfig, build_benchmark, write_manifest
 from cnstrain.evaluate.policies import resolve_model_path
 
+ROOT = Path(__file__).resolve().parents[2]
 TIMING = {"act_seconds"}
 
 
@@ -44,6 +46,13 @@ def test_eval_writes_results_and_is_independent_of_workers(manifest, tmp_path, c
     assert short["loop"]["max_steps"] == 5 and short["episodes"][0]["stop_reason"] == "max_steps"
     assert main(["eval", "--table", str(out)]) == 0
     assert "| pbvs-oracle | t-cli | 2/2" in capsys.readouterr().out
+    # By set: a column for every committed benchmark set (and this one), 'not run' where none.
+    assert main(["eval", "--table", str(out), "--by-set"]) == 0
+    head, _, row = capsys.readouterr().out.splitlines()
+    committed = sorted(p.stem.removeprefix("sim-v1-") for p in (ROOT / "manifests/benchmarks").glob("*.json"))
+    assert head == "| policy | " + " | ".join(f"`{c}`" for c in committed + ["t-cli"]) + " |"
+    te, re = res["summary"]["te_mm"]["success"]["mean"], res["summary"]["re_deg"]["success"]["mean"]
+    assert row == "| pbvs-oracle | " + "not run | " * len(committed) + f"2/2, {te:.2f}, {re:.2f} |"
 
 
 @pytest.mark.parametrize("argv, message", [
