@@ -199,7 +199,8 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
                 card[key] = card[key] or src.get(key, [])
         about, limits = about or src.get("about", ""), list(limits) or src.get("limits", [])
         chain_card = src.get("chain")
-        model_settings = list(src.get("model_settings", [])) + new_settings
+        merged = {m.partition("=")[0].strip(): m for m in list(src.get("model_settings", [])) + new_settings}
+        model_settings = list(merged.values())  # a key set again replaces its earlier value
     else:
         chain_card = None
     if arrive:

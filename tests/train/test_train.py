@@ -402,6 +402,10 @@ def test_export_writes_a_loadable_half_size_policy_with_its_card(dataset, tmp_pa
     changed = export_policy(out, tmp_path / "p9", model_settings=["rotation_search=true"])
     c9 = json.loads((changed / "card.json").read_text())
     assert c9["validation"] is None and c9["model_settings"] == ["rotation_search=true"] and c9["step"] == 2
+    # A setting turned back replaces its earlier value, and the weights come back byte for byte.
+    back = export_policy(changed, tmp_path / "p10", model_settings=["rotation_search=false"])
+    assert json.loads((back / "card.json").read_text())["model_settings"] == ["rotation_search=false"]
+    assert (back / "model.safetensors").read_bytes() == (out / "model.safetensors").read_bytes()
     (tmp_path / "p3" / "card.json").write_text("{not json")
     with pytest.raises(UserError, match="card.json"):
         NeuralPolicy.from_checkpoint(with_arrive)
