@@ -2,8 +2,8 @@
 # The main job on the built-in defaults, as `make demo` runs it: build the tiny dataset from
 # the built-in catalog, validate and inspect it, train the tiny P policy, and run the
 # closed-loop benchmark for it and for the oracle; then the shipped CPU-trained policy
-# (policies/, trained by the documented commands of docs/results.md) on a few near episodes
-# beside the oracle. Everything lands under $DEMO (default demo/).
+# (policies/, made by `cnstrain chain recipes/chains/cpu-P-near-error-short-plane.toml`) on a
+# few near episodes beside the oracle. Everything lands under $DEMO (default demo/).
 set -euo pipefail
 BIN=${BIN:-.venv/bin}
 DEMO=${DEMO:-demo}

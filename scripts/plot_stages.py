@@ -1,4 +1,4 @@
-"""Validation curves of a staged training chain on one time axis (docs/results.md's figure).
+"""Validation curves of a staged training chain on one time axis (docs/notebook.md's figure).
 
     .venv/bin/python scripts/plot_stages.py --out docs/images/servo-chain.png \
         --runs runs/cpu-P-near runs/cpu-P-near-dagger runs/cpu-P-near-teacher runs/cpu-P-near-dagger2 \

@@ -3,7 +3,7 @@ the texture cache of the tests that render, and tests/ on sys.path for the helpe
 (netconfig, livedata).
 
 The folders mirror the code's layers (docs/architecture.md): base, geometry, sim, dataset,
-interop, loader, model, train, evaluate, cli.
+interop, loader, model, train, evaluate, chain, cli.
 
 The shared datasets are read-only: a test that changes one works on a copy
 (``shutil.copytree`` into its tmp_path); the session checks at its end that each is unchanged.

@@ -107,7 +107,7 @@ class ModelConfig:
     about the optical axis and zoom) that best maps the current patch grid onto the coarse
     matches, fitted per pair (cnstrain.model.refine.fit_similarity), so the two crops show the
     surface in one orientation and size; the refiner's offset is rotated back. Its error grows
-    with the relative rotation (docs/results.md), which this removes from what it must learn."""
+    with the relative rotation (docs/notebook.md), which this removes from what it must learn."""
 
     refine_lk: bool = optional_key(False)
     """With ``refine``: polish the refined matches by pyramidal Lucas-Kanade tracking of each
@@ -115,7 +115,7 @@ class ModelConfig:
     (cnstrain.model.refine.lucas_kanade_polish; OpenCV, no weights, no gradient); the
     controller reads the polished matches. The refiner regresses the conditional mean of the
     offset (its prediction correlates 0.43 with the truth on the near val pairs), the tracker
-    finds the pixels' own alignment (docs/results.md)."""
+    finds the pixels' own alignment (docs/notebook.md)."""
 
     refine_plane: bool = optional_key(False)
     """With ``refine_lk``: polish against the ground plane's motion instead (cnstrain.model.refine.
@@ -124,7 +124,7 @@ class ModelConfig:
     tracked from its place on the plane, so that a match a texture period off, or one on flat
     texture, takes the plane's motion; pairs that do not align (ECC coefficient below 0.6) keep
     ``refine_lk``'s polish. On the near val pairs the matches' share more than 6 px off falls
-    from 0.32 to 0.17 (docs/results.md)."""
+    from 0.32 to 0.17 (docs/notebook.md)."""
 
     rotation_search: bool = optional_key(False)
     """Match the current image against the desired one turned by 0, 90, 180 and 270 degrees

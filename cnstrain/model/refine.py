@@ -1,7 +1,7 @@
 """Sub-patch refinement of the coarse matches.
 
 The score matrix places each current patch's match on the 16-pixel patch grid; the controller
-needs more (docs/results.md: on exact matches it servoes 20/20, on the nearest patch centre
+needs more (docs/notebook.md: on exact matches it servoes 20/20, on the nearest patch centre
 6/20). The refiner looks again at the pixels: for current patch i it cuts a crop of the current
 image around the patch centre and one of the desired image around the coarse match c_i (the
 expectation of S over the 3 x 3 patches around its argmax), stacks them (early fusion, as
@@ -137,7 +137,7 @@ def _gray(img: torch.Tensor):
 
 LK_WINDOW = 15
 """``lucas_kanade_polish``: side in pixels of the Lucas-Kanade window (at the network's
-resolution). Chosen on the near val pairs (docs/results.md): 11, 15 and 21 px windows give
+resolution). Chosen on the near val pairs (docs/notebook.md): 11, 15 and 21 px windows give
 median errors 2.1, 1.9 and 1.9 px, 15 the lowest direction term."""
 LK_LEVELS = 2
 """``lucas_kanade_polish``: pyramid levels above the image itself."""
@@ -204,7 +204,7 @@ def lucas_kanade_polish(current: torch.Tensor, desired: torch.Tensor, xy: torch.
 PLANE_LEVELS = 2
 """``plane_polish``: pyramid levels above the image on which ECC aligns the pair before the
 image itself (coarse to fine: 32, 64 and 128 px at the network's 128). Chosen on a tuning set
-of near pairs drawn apart from the training and validation data (docs/results.md)."""
+of near pairs drawn apart from the training and validation data (docs/notebook.md)."""
 PLANE_MIN_CC = 0.6
 """``plane_polish``: a pair whose aligned images correlate less than this (ECC's enhanced
 correlation coefficient, in [-1, 1]) is polished by :func:`lucas_kanade_polish` instead. The
