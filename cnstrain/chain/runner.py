@@ -20,7 +20,9 @@ The log of each step is ``runs/chains/NAME/logs/NN-STEP.log`` (appended at every
 
 from __future__ import annotations
 
+import contextlib
 import datetime
+import fcntl
 import hashlib
 import json
 import os
@@ -171,12 +173,13 @@ class Chain:
             key = step_key(step, written_by)
             written_by[norm(step.output)] = key
             what, rec = self.decide(step, key)
-            if what == "refuse":
-                raise UserError(f"step {step.number} ({step.name}): its recipe or inputs changed since {step.output} was "
-                                f"made (key {rec.key[:12]}, now {key[:12]}); delete {step.output} to rebuild it",
-                                self.path)
+            refusal = (f"step {step.number} ({step.name}): its recipe or inputs changed since {step.output} was made "
+                       f"(key {rec.key[:12]}, now {key[:12]}); delete {step.output} to rebuild it") if what == "refuse" else ""
+            if refusal and not dry_run:
+                raise UserError(refusal, self.path)
             if dry_run:
-                note = f"done in {duration(rec.wall_s)}, skipped" if what == "skip" else "to run"
+                note = {"skip": f"done in {duration(rec.wall_s) if rec else ''}, skipped", "run": "to run",
+                        "refuse": f"refused: {refusal}"}[what]
                 print(f"# [{step.number}/{len(self.steps)}] {step.name}: {note}\n{shlex.join(step.argv)}")
                 outcomes.append(Outcome(step, "skipped" if what == "skip" else "to run", rec.wall_s if rec else None))
                 continue
@@ -255,6 +258,22 @@ def summary_table(outcomes: list[Outcome]) -> str:
     return "\n".join(rows) + "\n"
 
 
+@contextlib.contextmanager
+def _locked(chain: Chain):
+    """One run of a chain at a time: a second is refused with one line."""
+    chain.state.mkdir(parents=True, exist_ok=True)
+    with open(chain.state / ".lock", "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise UserError(f"another cnstrain chain is running this chain (lock {chain.state / '.lock'})",
+                            chain.path) from None
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def run_chain(path: str | Path, dry_run: bool = False) -> int:
     chain = Chain(path)
     if not dry_run:
@@ -262,7 +281,8 @@ def run_chain(path: str | Path, dry_run: bool = False) -> int:
               flush=True)
     previous = signal.signal(signal.SIGTERM, _terminated)
     try:
-        outcomes = chain.run(dry_run)
+        with contextlib.nullcontext() if dry_run else _locked(chain):
+            outcomes = chain.run(dry_run)
     except (Interrupted, KeyboardInterrupt):
         running = [s for s in chain.steps if (r := Record.read(chain.record_path(s))) and r.status == "running"]
         where = f" during step {running[-1].number} ({running[-1].name}; log {chain.log_path(running[-1])})" if running else ""

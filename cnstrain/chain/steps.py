@@ -167,7 +167,8 @@ def _export(s: ExportStep, at: _Where) -> dict:
     argv += [a for m in s.model for a in ("--model", m)]
     argv += ["--about", s.about] if s.about else []
     argv += [a for lim in s.limits for a in ("--limit", lim)]
-    argv += ["--chain", str(at.chain_path)]  # the card names the chain that makes the policy
+    rel = os.path.relpath(at.chain_path)  # the card names the chain that makes the policy, as typed from here
+    argv += ["--chain", rel if not rel.startswith("..") else os.path.abspath(at.chain_path)]
     return dict(argv=argv, output=s.out, inputs=[s.export, *s.results, *s.baselines], recipe=None, recipe_hash=None,
                 resumes=False, complete=lambda: files_complete(s.out, EXPORT_FILES))
 

@@ -132,3 +132,16 @@ def test_the_recipe_folders_say_which_recipes_are_shipped(monkeypatch):
             load_dagger_recipe(p)
         else:
             load_data_recipe(p)
+
+
+def test_a_second_run_of_a_running_chain_is_refused(clean_clone, capsys):
+    import fcntl
+
+    state = clean_clone / "runs/chains/tiny"
+    state.mkdir(parents=True)
+    with open(state / ".lock", "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)  # as a running `cnstrain chain` holds it
+        assert main(["chain", "recipes/chains/tiny.toml"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "another cnstrain chain is running this chain" in err
+    assert not (state / "steps").exists()
