@@ -1,7 +1,8 @@
 """What the runner knows of each step: its command line, what it writes and reads, the hash of
 the recipe it runs, and when its output is complete by the command's own account.
 
-Each kind is one function ``_KIND(spec) -> Step``; nothing here runs a command.
+Each kind is one function ``_KIND(spec, where) -> dict`` of the Step's fields; nothing here runs a
+command.
 """
 
 from __future__ import annotations
