@@ -10,12 +10,29 @@ from pathlib import Path
 from typing import Iterator
 
 
+def cache_dir() -> Path:
+    """Per-user cache folder of cnsdata (textures, converted meshes, shards read from an object
+    store): ``$CNSDATA_CACHE``, else ``$XDG_CACHE_HOME/cnsdata``, else ``~/.cache/cnsdata``."""
+    root = os.environ.get("CNSDATA_CACHE")
+    if root:
+        return Path(root)
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "cnsdata"
+
+
 def file_sha256(path: str | Path) -> str:
     """sha256 of a file's bytes, read in 1 MiB blocks."""
-    h = hashlib.sha256()
     with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
+        return stream_sha256(f)
+
+
+def stream_sha256(f) -> str:
+    """sha256 of everything in the open binary file ``f`` (read from its start in 1 MiB
+    blocks; the position is left at the end)."""
+    h = hashlib.sha256()
+    f.seek(0)
+    for block in iter(lambda: f.read(1 << 20), b""):
+        h.update(block)
     return h.hexdigest()
 
 

@@ -29,6 +29,7 @@ from cnsdata.dataset.dagger import DaggerSettings, DaggerWorld, collect_shards, 
 from cnsdata.dataset.recipe import DataRecipe
 from cnsdata.errors import UserError
 from cnsdata.sim import sampling
+from cnsdata.storage import open_root, parse_storage_options
 
 __all__ = ["PolicyRollouts", "collect", "configure_parser", "run"]
 
@@ -135,7 +136,8 @@ def run(args) -> int:
         raise UserError("--workers must be at least 1")
     if not Path(args.run).is_dir():
         raise UserError("no such run directory", args.run)
-    jobs = [(args.run, args.out, recipe, settings, w, args.episodes, args.seconds) for w in range(args.workers)]
+    out = open_root(args.out, parse_storage_options(args.storage_option))
+    jobs = [(args.run, out, recipe, settings, w, args.episodes, args.seconds) for w in range(args.workers)]
     if args.workers == 1:
         total = collect(*jobs[0])
     else:

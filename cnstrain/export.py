@@ -27,12 +27,14 @@ from cnsdata.fileio import atomic_write_bytes
 
 def _data_sources(recipe: dict) -> list[dict]:
     from cnsdata.dataset.manifest import read_manifest
+    from cnsdata.storage import open_root, parse_storage_options
 
     out = []
+    options = parse_storage_options(recipe["data"].get("storage_options", ()))
     for src in recipe["data"]["sources"]:
         entry = {"path": src["path"], "weight": src.get("weight", 1.0)}
         try:
-            m = read_manifest(src["path"])
+            m = read_manifest(open_root(src["path"], options))
             entry.update(name=m.recipe.get("name"), recipe_hash=m.recipe_hash, samples=m.num_samples)
         except UserError:
             entry["missing"] = True

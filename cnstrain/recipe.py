@@ -26,7 +26,9 @@ class DataSource:
     """One dataset directory (holding dataset.json) and its share of each epoch."""
 
     path: str
-    """Dataset directory, relative to the working directory (or absolute)."""
+    """Dataset directory, relative to the working directory (or absolute), or an object-store
+    URL (``s3://bucket/prefix``; ``data.storage_options`` and the environment configure the
+    client)."""
     weight: float = 1.0
     """Mixing weight: the share of an epoch's samples drawn from this source."""
     live: bool = False
@@ -58,8 +60,15 @@ class DataConfig:
     """Compute each sample's ground-truth coarse correspondences from its stored depth (the
     datasets need ``output.store_depth``) and log the validation match accuracy; implied by
     ``loss.matching`` > 0."""
+    storage_options: tuple[str, ...] = optional_key(())
+    """``KEY=VALUE`` options of the object-store client for URL sources (and the DAgger
+    output), as ``--storage-option`` takes them, e.g. ``["endpoint_url=http://host:8333"]``;
+    credentials are better left to the environment or ``~/.aws``."""
 
     def __post_init__(self):
+        for item in self.storage_options:
+            if "=" not in item or not item.split("=", 1)[0].strip():
+                raise ValueError(f"data.storage_options: {item!r} is not of the form KEY=VALUE")
         if not self.sources:
             raise ValueError("data.sources: at least one [[data.sources]] table is needed")
         if not 0 <= self.workers <= 64:

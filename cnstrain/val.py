@@ -94,16 +94,19 @@ def constant_baseline(recipe) -> dict:
     this one's has learnt nothing about the direction of motion."""
     import numpy as np
 
-    from cnsdata.dataset.manifest import SHARD_DIR, read_manifest
+    from cnsdata.dataset.manifest import read_manifest, shard_file
     from cnsdata.geometry import sigma_inv
+    from cnsdata.storage import open_root, parse_storage_options
 
     from .data.mcap_read import read_pairs
 
     log_norms, dirs, weights = [], [], []
+    options = parse_storage_options(recipe.data.storage_options)
     for src in recipe.data.sources:
         labels = []
-        for entry in read_manifest(src.path).shards:
-            found, _ = read_pairs(f"{src.path}/{SHARD_DIR}/{entry.name}", images=False, validate_crcs=False)
+        root = open_root(src.path, options)
+        for entry in read_manifest(root).shards:
+            found, _ = read_pairs(shard_file(root, entry), images=False, validate_crcs=False)
             labels += [rec["label"] for rec, _p in found.values() if rec["split"] == "train"]
         if not labels:
             continue

@@ -36,7 +36,8 @@ from ..config import add_set_argument, apply_overrides, from_dict, read_toml, re
 from ..control.servo import DT, GAIN
 from ..errors import UserError
 from ..geometry import Intrinsics, pose_errors
-from .manifest import SHARD_DIR, Manifest, ShardEntry, add_shard, locked, manifest_path, write_manifest
+from ..storage import add_storage_argument, open_root
+from .manifest import SHARD_DIR, Manifest, ShardEntry, add_shard, create_manifest, shard_rel
 from .recipe import DataRecipe
 
 INDEX_STRIDE = 10**9
@@ -241,34 +242,36 @@ def shard_name(worker: int, k: int) -> str:
     return f"dagger-w{worker:02d}-{k:06d}.mcap"
 
 
-def ensure_manifest(out_dir: Path, recipe: DataRecipe, settings: DaggerSettings) -> None:
+def ensure_manifest(out_dir, recipe: DataRecipe, settings: DaggerSettings) -> None:
     """Create the DAgger dataset's (empty) manifest unless it exists: the recipe with its
-    ``dagger`` table, library versions, git revision and renderer (under the dataset's lock)."""
+    ``dagger`` table, library versions, git revision and renderer (under the dataset's lock,
+    or by a conditional create in a store). ``out_dir``: a folder, a URL or a root."""
     from .generate import RENDERER_NAMES, git_revision, library_versions
 
-    with locked(out_dir):
-        if manifest_path(out_dir).exists():
-            return
-        d = recipe.to_dict()
-        d["dagger"] = dataclasses.asdict(settings)
-        write_manifest(
-            out_dir,
-            Manifest(kind="dagger", recipe=d, recipe_hash=recipe_hash(d), versions=library_versions(),
-                     git_revision=git_revision(), renderer=RENDERER_NAMES[recipe.renderer], planned_shards=None),
-        )
+    d = recipe.to_dict()
+    d["dagger"] = dataclasses.asdict(settings)
+    create_manifest(
+        out_dir,
+        Manifest(kind="dagger", recipe=d, recipe_hash=recipe_hash(d), versions=library_versions(),
+                 git_revision=git_revision(), renderer=RENDERER_NAMES[recipe.renderer], planned_shards=None),
+    )
 
 
 def collect_shards(out_dir, recipe: DataRecipe, settings: DaggerSettings, worker: int, rollouts: Rollouts,
                    episodes: int = 0, stop_after_s: float = 0.0, log: Callable[[str], None] | None = None) -> int:
     """Worker ``worker``'s shard loop: episodes of ``rollouts`` until ``episodes`` (0: no limit)
     or ``stop_after_s``, ``episodes_per_shard`` to a shard. Resumes after the shards the worker
-    already wrote; ``log`` is told of each shard written. Returns the samples written."""
+    already wrote; ``log`` is told of each shard written. Returns the samples written.
+    ``out_dir``: a folder, an object-store URL or a root (:func:`cnsdata.storage.open_root`);
+    in a store each shard is uploaded whole, then listed by compare-and-swap, so collectors on
+    several machines may append to one live dataset."""
     from .generate import git_revision, library_versions
     from .manifest import read_manifest
     from .shards import ShardWriter
 
-    out_dir = Path(out_dir)
-    (out_dir / SHARD_DIR).mkdir(parents=True, exist_ok=True)
+    out_dir = open_root(out_dir)
+    if out_dir.is_local:
+        (out_dir.path / SHARD_DIR).mkdir(parents=True, exist_ok=True)
     ensure_manifest(out_dir, recipe, settings)
     mine = [e for e in read_manifest(out_dir).shards if e.extra.get("worker") == worker]
     k = len(mine)
@@ -279,13 +282,14 @@ def collect_shards(out_dir, recipe: DataRecipe, settings: DaggerSettings, worker
     while (not episodes or n < episodes) and (not stop_after_s or time.time() - t0 < stop_after_s):
         rollouts.refresh_policy()
         name = shard_name(worker, k)
-        (out_dir / SHARD_DIR / (name + ".partial")).unlink(missing_ok=True)
+        if out_dir.is_local:
+            (out_dir.path / SHARD_DIR / (name + ".partial")).unlink(missing_ok=True)
         prov = {"kind": "dagger", "recipe_hash": read_manifest(out_dir).recipe_hash, "worker": str(worker),
                 "checkpoint_step": str(rollouts.checkpoint_step), "git_revision": git_revision(),
                 "renderer": rollouts.renderer_name,
                 "library_versions": ",".join(f"{a}={b}" for a, b in sorted(library_versions().items()))}
         count, eps = 0, 0
-        with ShardWriter(out_dir / SHARD_DIR / name, prov) as writer:
+        with ShardWriter.to_root(out_dir, shard_rel(name), prov) as writer:
             while eps < settings.episodes_per_shard and (not episodes or n + eps < episodes):
                 count += rollouts.episode(n + eps, next_index + count, writer)
                 eps += 1
@@ -307,12 +311,13 @@ def collect_shards(out_dir, recipe: DataRecipe, settings: DaggerSettings, worker
 def configure_parser(p) -> None:
     """The collector's arguments (``cnstrain dagger``; ``cnsdata dagger`` only points there)."""
     p.add_argument("--run", required=True, help="cnstrain fit run directory whose checkpoints act")
-    p.add_argument("--out", required=True, help="DAgger dataset directory (created or extended)")
+    p.add_argument("--out", required=True, help="DAgger dataset directory, or object-store URL (s3://bucket/prefix), created or extended")
     p.add_argument("--recipe", default="recipes/data/tiny.toml", help="data recipe for scenes/poses/camera, with an optional [dagger] table")
     p.add_argument("--workers", type=int, default=1, help="collector processes")
     p.add_argument("--episodes", type=int, default=0, help="episodes per worker (0: until stopped)")
     p.add_argument("--seconds", type=float, default=0.0, help="stop after about this long (0: no limit)")
     add_set_argument(p)
+    add_storage_argument(p)
 
 
 def run(args) -> int:

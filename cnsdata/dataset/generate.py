@@ -10,6 +10,12 @@ Run again on the same directory, the command verifies the finished shards (sha25
 manifest), rebuilds the rest and ends with the dataset an uninterrupted run would have made;
 when everything is there it says so and does nothing. A directory built from another recipe
 is refused.
+
+``--out`` may be an object-store URL (``s3://bucket/prefix``): each worker (a local process or
+a Ray task on any node) uploads its finished shards whole and the command lists them in the
+manifest by compare-and-swap (:mod:`cnsdata.storage`); the shards and the manifest are the
+bytes a local build writes. There a finished shard is one that is listed and whose object
+exists: objects are never torn, and ``cnsdata validate`` checks their bytes.
 """
 
 from __future__ import annotations
@@ -29,9 +35,10 @@ from .. import __version__
 from ..config import add_set_argument
 from ..errors import UserError
 from ..fileio import file_sha256
+from ..storage import add_storage_argument, open_root, parse_storage_options
 from ..geometry import normalized_label, relative_pose
 from ..sim.draw import SCENE_ATTEMPTS, NoVisibleScene, draw_pair, draw_scene, redraw_scenes, rng_for, scene_split
-from .manifest import SHARD_DIR, Manifest, ShardEntry, add_shard, locked, read_manifest, manifest_path
+from .manifest import MANIFEST, SHARD_DIR, Manifest, ShardEntry, add_shard, create_manifest, read_manifest, shard_rel
 from .recipe import DataRecipe, load_data_recipe, recipe_from_dict
 from .shards import Sample, ShardWriter, depth_stride_view, encode_image
 
@@ -132,14 +139,14 @@ class ShardBuilder:
             "shard": str(k),
         }
 
-    def build(self, k: int, out_dir: Path) -> tuple[ShardEntry, ShardStats]:
+    def build(self, k: int, out_dir) -> tuple[ShardEntry, ShardStats]:
+        """Write shard k into the dataset root ``out_dir`` (a folder, a URL or a root)."""
         r = self.recipe
         S, per_scene = r.output.samples_per_shard, r.output.samples_per_scene
         stats = ShardStats()
         t0 = time.perf_counter()
         timed = _TimedRenderer(self.renderer)
-        path = out_dir / SHARD_DIR / shard_name(k)
-        with ShardWriter(path, self.provenance(k)) as writer:
+        with ShardWriter.to_root(out_dir, shard_rel(shard_name(k)), self.provenance(k)) as writer:
             for first in range(k * S, (k + 1) * S, per_scene):
                 spec, samples = self._scene_samples(first, per_scene, timed, stats)
                 writer.add_scene(spec.scene_id, spec.to_dict())
@@ -212,8 +219,10 @@ class ShardBuilder:
 _BUILDERS: dict[str, ShardBuilder] = {}
 
 
-def build_shard(recipe_dict: dict, k: int, out_dir: str, revision: str | None = None) -> tuple[dict, dict]:
+def build_shard(recipe_dict: dict, k: int, out_dir, revision: str | None = None) -> tuple[dict, dict]:
     """Build shard k of a recipe (a plain function, so process pools and Ray can call it).
+    ``out_dir``: the dataset folder, or its root (a :class:`cnsdata.storage.StoreRoot` travels
+    with its storage options).
 
     ``revision`` is the git revision recorded in the shard (the coordinating process reads it
     once, so all shards of one build agree). The builder (renderer + catalog) is cached per
@@ -226,7 +235,7 @@ def build_shard(recipe_dict: dict, k: int, out_dir: str, revision: str | None = 
             old.close()
         _BUILDERS.clear()
         builder = _BUILDERS[recipe.hash] = ShardBuilder(recipe, revision)
-    entry, stats = builder.build(k, Path(out_dir))
+    entry, stats = builder.build(k, open_root(out_dir))
     return dataclasses.asdict(entry), dataclasses.asdict(stats)
 
 
@@ -245,23 +254,31 @@ def _new_manifest(recipe: DataRecipe) -> Manifest:
     )
 
 
-def plan(recipe: DataRecipe, out_dir: Path) -> tuple[Manifest | None, list[int]]:
-    """The existing manifest (if any) and the shards still to build; refuses another recipe."""
+def plan(recipe: DataRecipe, out_dir) -> tuple[Manifest | None, list[int]]:
+    """The existing manifest (if any) and the shards still to build; refuses another recipe.
+
+    A shard is done when the manifest lists it and, in a folder, its file has the listed
+    sha256; in a store, when its object exists (an object is written whole or not at all)."""
+    root = open_root(out_dir)
     existing = None
-    if manifest_path(out_dir).exists():
-        existing = read_manifest(out_dir)
+    if root.exists(MANIFEST):
+        existing = read_manifest(root)
         if existing.recipe_hash != recipe.hash:
             raise UserError(
                 f"was built from a different recipe (hash {existing.recipe_hash[:12]}, this one "
                 f"{recipe.hash[:12]}); choose another --out or delete the directory",
                 out_dir,
             )
+    present = None if root.is_local or existing is None else root.list_files(SHARD_DIR)
     pending = []
     for k in range(recipe.output.num_shards):
         entry = existing.shard(shard_name(k)) if existing else None
-        path = out_dir / SHARD_DIR / shard_name(k)
-        if entry is not None and path.is_file() and file_sha256(path) == entry.sha256:
-            continue
+        if entry is not None:
+            if present is not None and shard_name(k) in present:
+                continue
+            path = root.where(shard_rel(shard_name(k)))
+            if root.is_local and path.is_file() and file_sha256(path) == entry.sha256:
+                continue
         pending.append(k)
     return existing, pending
 
@@ -280,25 +297,26 @@ def generate(
     ``stats``, when given, receives the totals of the shards built (samples, scenes, summed
     worker seconds, seconds inside the renderer, rejections). A write that fails (a full
     disk) is a :class:`UserError` of one line: the finished shards stay in the manifest and
-    the same call resumes."""
-    out_dir = Path(out_dir)
-    (out_dir / SHARD_DIR).mkdir(parents=True, exist_ok=True)
-    existing, pending = plan(recipe, out_dir)
+    the same call resumes. ``out_dir``: a folder, an object-store URL, or a root
+    (:func:`cnsdata.storage.open_root`, which carries storage options)."""
+    root = open_root(out_dir)
+    out_dir = root.path if root.is_local else root
+    if root.is_local:
+        (out_dir / SHARD_DIR).mkdir(parents=True, exist_ok=True)
+    existing, pending = plan(recipe, root)
     if not pending:
         m = existing
         print(f"cnsdata generate: {out_dir} is complete ({len(m.shards)} shards, {m.num_samples} samples); nothing to do")
         return m
     base = existing or _new_manifest(recipe)
     if existing is None:
-        from .manifest import write_manifest
-
         try:
-            with locked(out_dir):
-                write_manifest(out_dir, base)
+            create_manifest(root, base)
         except OSError as exc:
             raise _write_failure(exc, out_dir, 0, recipe.output.num_shards) from None
-    for k in pending:  # leftovers of an interrupted run are rebuilt from scratch
-        (out_dir / SHARD_DIR / (shard_name(k) + ".partial")).unlink(missing_ok=True)
+    if root.is_local:
+        for k in pending:  # leftovers of an interrupted run are rebuilt from scratch
+            (out_dir / SHARD_DIR / (shard_name(k) + ".partial")).unlink(missing_ok=True)
 
     from tqdm import tqdm
 
@@ -309,16 +327,22 @@ def generate(
     totals = stats if stats is not None else ShardStats()
     t0 = time.perf_counter()
     revision = git_revision()  # once per build: every shard of it records the same revision
-    args = [(recipe.to_dict(), k, str(out_dir), revision) for k in pending]
+    args = [(recipe.to_dict(), k, str(out_dir) if root.is_local else root, revision) for k in pending]
     done = recipe.output.num_shards - len(pending)
     try:
         for entry_d, stats_d in _run(args, workers, engine, ray_address):
-            manifest = add_shard(out_dir, ShardEntry(**entry_d))
+            manifest = add_shard(root, ShardEntry(**entry_d))
             done += 1
             _add_stats(totals, ShardStats(**stats_d))
             bar.update(stats_d["samples"])
     except OSError as exc:  # a full disk, say: what is finished stays, the same command resumes
         raise _write_failure(exc, out_dir, done, recipe.output.num_shards) from None
+    except UserError as exc:
+        if root.is_local:
+            raise
+        # The store failed (unreachable past the retries, access refused): same promise.
+        raise UserError(f"{exc}; {done} of {recipe.output.num_shards} shards are done and kept; "
+                        "fix the cause and run the same command again to resume") from None
     finally:
         bar.close()
     wall = time.perf_counter() - t0
@@ -410,11 +434,12 @@ def _run_ray(args, workers: int, ray_address: str | None):
 
 def configure_parser(p) -> None:
     p.add_argument("recipe", help="data recipe (TOML), e.g. recipes/data/tiny.toml")
-    p.add_argument("--out", required=True, help="dataset directory to create or finish")
+    p.add_argument("--out", required=True, help="dataset directory, or object-store URL (s3://bucket/prefix), to create or finish")
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
     p.add_argument("--engine", choices=["local", "ray"], default="local", help="local process pool or Ray tasks")
     p.add_argument("--ray-address", default=None, help="address of an existing Ray cluster (engine ray)")
     add_set_argument(p)
+    add_storage_argument(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -422,5 +447,6 @@ def run(args) -> int:
     recipe = load_data_recipe(args.recipe, sets=args.set)
     if args.workers < 1:
         raise UserError("--workers must be at least 1")
-    generate(recipe, args.out, args.workers, args.engine, args.ray_address, progress=not args.no_progress)
+    out = open_root(args.out, parse_storage_options(args.storage_option))
+    generate(recipe, out, args.workers, args.engine, args.ray_address, progress=not args.no_progress)
     return 0

@@ -5,7 +5,8 @@ size, codec, renderer) and the distributions that matter for servoing: initial r
 translation error, in-plane rotation, elevation and radius of both poses, label norms, d*,
 focal length (and for DAgger data: episode lengths, share of expert actions). With ``--out``
 it writes ``summary.json``, ``contact_sheet.png`` (random pairs, current beside desired, with
-the pose error) and ``histograms.png``.
+the pose error) and ``histograms.png``. ``DIR`` may be an object-store URL: shards are read
+through the local shard cache (:mod:`cnsdata.objectcache`).
 """
 
 from __future__ import annotations
@@ -17,7 +18,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..geometry import relative_pose, rotvec
-from .manifest import SHARD_DIR, read_manifest
+from ..storage import add_storage_argument, open_root, parse_storage_options
+from .manifest import read_manifest, shard_file
 from .shards import decode_image, read_shard, read_shard_info
 
 QUANTILES = (0.0, 0.05, 0.5, 0.95, 1.0)
@@ -32,8 +34,9 @@ def _pose_stats(T_world_cam: np.ndarray, center: np.ndarray) -> tuple[float, flo
 
 def collect(dataset_dir: str | Path) -> dict:
     """Per-sample quantities of a dataset (no image decoding)."""
-    d = Path(dataset_dir)
-    m = read_manifest(d)
+    root = open_root(dataset_dir)
+    d = root.path if root.is_local else root
+    m = read_manifest(root)
     cols: dict[str, list] = {k: [] for k in (
         "rotation_error_deg", "translation_error_m", "translation_error_unit", "inplane_rotation_deg",
         "desired_radius_m", "desired_elevation_deg", "current_radius_m", "current_elevation_deg",
@@ -45,7 +48,7 @@ def collect(dataset_dir: str | Path) -> dict:
     sizes, codecs = set(), set()
     refs = []  # (shard, position) of every sample, for the contact sheet
     for entry in m.shards:
-        path = d / SHARD_DIR / entry.name
+        path = shard_file(root, entry)
         info = read_shard_info(path)
         scenes.update(info.scenes)
         for pos, s in enumerate(read_shard(path, decode_images=False)):
@@ -154,8 +157,9 @@ def write_report(dataset_dir: str | Path, out_dir: str | Path, data: dict, pairs
         for i in picks:
             wanted.setdefault(refs[i][0], set()).add(refs[i][1])
         tiles = []
+        entries = {e.name: e for e in read_manifest(dataset_dir).shards}
         for shard, positions in sorted(wanted.items()):
-            for pos, s in enumerate(read_shard(Path(dataset_dir) / SHARD_DIR / shard, decode_images=False)):
+            for pos, s in enumerate(read_shard(shard_file(dataset_dir, entries[shard]), decode_images=False)):
                 if pos in positions:
                     T = relative_pose(s.T_world_des, s.T_world_cur)
                     re = np.degrees(np.linalg.norm(rotvec(T[:3, :3])))
@@ -191,16 +195,18 @@ def write_report(dataset_dir: str | Path, out_dir: str | Path, data: dict, pairs
 
 
 def configure_parser(p) -> None:
-    p.add_argument("dataset", help="dataset directory (holds dataset.json)")
+    p.add_argument("dataset", help="dataset directory (holds dataset.json), or object-store URL (s3://bucket/prefix)")
     p.add_argument("--out", default=None, metavar="REPORT_DIR", help="write summary.json, contact_sheet.png, histograms.png")
     p.add_argument("--pairs", type=int, default=12, help="pairs on the contact sheet (default 12)")
     p.add_argument("--seed", type=int, default=0, help="which random pairs are shown")
+    add_storage_argument(p)
 
 
 def run(args) -> int:
-    data = collect(args.dataset)
+    root = open_root(args.dataset, parse_storage_options(args.storage_option))
+    data = collect(root)
     print(format_summary(data["summary"]))
     if args.out:
-        for p in write_report(args.dataset, args.out, data, args.pairs, args.seed):
+        for p in write_report(root, args.out, data, args.pairs, args.seed):
             print(f"wrote {p}")
     return 0

@@ -6,18 +6,22 @@ recipe, its hash, the versions that built it and the renderer. It is rewritten a
 (a training run following a live DAgger dataset) always see a complete manifest, and several
 writers never lose each other's shards. No wall-clock time is recorded, so rebuilding a
 dataset gives the same manifest.
+
+A dataset may also live under a prefix of an object store (``s3://bucket/prefix``): there the
+manifest is replaced by compare-and-swap instead of under a lock, and shards are uploaded
+whole before they are listed (:mod:`cnsdata.storage`); every function here takes a path, a
+URL or a root (:func:`cnsdata.storage.open_root`).
 """
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
+import copy
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from ..errors import UserError
-from ..fileio import atomic_write_text
+from ..storage import open_root
 
 FORMAT = "cnsv2-dataset"
 FORMAT_VERSION = 1
@@ -66,18 +70,40 @@ class Manifest:
 
 
 def manifest_path(dataset_dir: str | Path) -> Path:
+    """The manifest's path in a local dataset folder."""
     return Path(dataset_dir) / MANIFEST
 
 
-def read_manifest(dataset_dir: str | Path) -> Manifest:
+LOCK = ".manifest.lock"
+"""The lock file of a local dataset's read-modify-writes (a store uses compare-and-swap)."""
+
+
+def shard_rel(name: str) -> str:
+    """A shard's path relative to the dataset root."""
+    return f"{SHARD_DIR}/{name}"
+
+
+def read_manifest(dataset_dir) -> Manifest:
     """Read and check a dataset manifest; problems are one-line user errors."""
-    path = manifest_path(dataset_dir)
-    if not Path(dataset_dir).is_dir():
-        raise UserError("no such dataset directory", dataset_dir)
-    if not path.is_file():
-        raise UserError(f"no {MANIFEST}: not a dataset directory (or nothing finished yet)", dataset_dir)
+    root = open_root(dataset_dir)
+    if root.is_local:
+        path = root.path / MANIFEST
+        if not root.path.is_dir():
+            raise UserError("no such dataset directory", dataset_dir)
+        if not path.is_file():
+            raise UserError(f"no {MANIFEST}: not a dataset directory (or nothing finished yet)", dataset_dir)
+        return parse_manifest(path.read_text(), path)
     try:
-        d = json.loads(path.read_text())
+        data = root.read_bytes(MANIFEST)
+    except FileNotFoundError:
+        raise UserError(f"no {MANIFEST}: not a dataset (or nothing finished yet)", root) from None
+    return parse_manifest(data.decode("utf-8", errors="replace"), root.where(MANIFEST))
+
+
+def parse_manifest(text: str, path) -> Manifest:
+    """A manifest from its JSON text (``path`` names it in errors)."""
+    try:
+        d = json.loads(text)
     except json.JSONDecodeError as exc:
         raise UserError(f"manifest is not valid JSON ({exc})", path) from None
     if not isinstance(d, dict) or d.get("format") != FORMAT:
@@ -100,33 +126,52 @@ def read_manifest(dataset_dir: str | Path) -> Manifest:
         raise UserError(f"manifest is missing or has malformed fields ({exc})", path) from None
 
 
-def write_manifest(dataset_dir: str | Path, manifest: Manifest) -> None:
-    """Atomically replace ``dataset.json``."""
-    atomic_write_text(manifest_path(dataset_dir), manifest.to_json())
+def write_manifest(dataset_dir, manifest: Manifest) -> None:
+    """Atomically replace ``dataset.json`` (a local folder: temporary file, fsync, rename;
+    a store: one whole object)."""
+    open_root(dataset_dir).write_bytes(MANIFEST, manifest.to_json().encode("utf-8"))
 
 
-@contextlib.contextmanager
+def create_manifest(dataset_dir, manifest: Manifest) -> Manifest:
+    """Write ``manifest`` unless the dataset has one (under the lock, or by a conditional
+    create); returns the one it holds afterwards."""
+    root = open_root(dataset_dir)
+    out = root.update(MANIFEST, lambda old: manifest.to_json().encode("utf-8") if old is None else None, LOCK)
+    return parse_manifest(out.decode("utf-8"), root.where(MANIFEST))
+
+
 def locked(dataset_dir: str | Path):
-    """Exclusive lock for read-modify-write of the manifest across processes."""
-    Path(dataset_dir).mkdir(parents=True, exist_ok=True)
-    with open(Path(dataset_dir) / ".manifest.lock", "a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
+    """Exclusive lock for read-modify-write of a local dataset's manifest across processes."""
+    return open_root(dataset_dir).locked(LOCK)
 
 
-def add_shard(dataset_dir: str | Path, entry: ShardEntry, new_manifest: Manifest | None = None) -> Manifest:
-    """Record a finished shard (replacing an entry of the same name), under the lock."""
-    with locked(dataset_dir):
-        if manifest_path(dataset_dir).exists():
-            m = read_manifest(dataset_dir)
+def add_shard(dataset_dir, entry: ShardEntry, new_manifest: Manifest | None = None) -> Manifest:
+    """Record a finished shard (replacing an entry of the same name): under the lock in a
+    folder, by compare-and-swap in a store (applied again if another writer came first)."""
+    root = open_root(dataset_dir)
+    where = root.where(MANIFEST)
+
+    def change(old: bytes | None) -> bytes:
+        if old is not None:
+            m = parse_manifest(old.decode("utf-8", errors="replace"), where)
         elif new_manifest is not None:
-            m = new_manifest
+            m = copy.deepcopy(new_manifest)
         else:
             raise UserError("no manifest to add a shard to", dataset_dir)
         m.shards = [s for s in m.shards if s.name != entry.name] + [entry]
         m.shards.sort(key=lambda s: (s.first_index, s.name))
-        write_manifest(dataset_dir, m)
-        return m
+        return m.to_json().encode("utf-8")
+
+    return parse_manifest(root.update(MANIFEST, change, LOCK).decode("utf-8"), where)
+
+
+def shard_file(dataset_dir, entry: ShardEntry, cache=None) -> Path:
+    """A local file holding the bytes of a listed shard: the file itself in a folder; in a
+    store, a copy in the shard cache (:class:`cnsdata.objectcache.ObjectCache`, downloaded if
+    need be and checked against the entry's sha256)."""
+    root = open_root(dataset_dir)
+    if root.is_local:
+        return root.path / SHARD_DIR / entry.name
+    from ..objectcache import ObjectCache
+
+    return (cache or ObjectCache()).ensure(root, shard_rel(entry.name), entry.sha256)

@@ -20,13 +20,15 @@ topic                       schema                       content
 
 Scene specs travel as attachments ``scenes/<scene_id>.json``; provenance is the metadata
 record ``cnsv2.provenance``. A shard is written to ``NAME.partial``, flushed, fsynced and
-renamed, so a file named ``*.mcap`` is always complete.
+renamed, so a file named ``*.mcap`` is always complete; into an object store, it is written to
+an unnamed local temporary file and uploaded whole when complete (:meth:`ShardWriter.to_root`).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -44,7 +46,7 @@ from scipy.spatial.transform import Rotation
 
 from .. import __version__
 from ..errors import ShardError
-from ..fileio import file_sha256, fsync_dir
+from ..fileio import file_sha256, fsync_dir, stream_sha256
 from ..geometry import Intrinsics, quat_from_matrix
 from ..png import encode_png, sub_png_rows, unfilter_sub
 
@@ -224,14 +226,21 @@ class ShardWriter:
     """Write one shard atomically: ``NAME.partial`` until :meth:`close` renames it.
 
     Use as a context manager; if the block raises, the partial file is removed and nothing
-    named ``NAME`` appears.
+    named ``NAME`` appears. :meth:`to_root` writes into a dataset root, local or in a store.
     """
 
-    def __init__(self, path: str | Path, provenance: dict[str, str], chunk_size: int = CHUNK_SIZE):
-        self.path = Path(path)
-        self.partial = self.path.with_name(self.path.name + ".partial")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.partial, "wb")
+    def __init__(self, path: str | Path, provenance: dict[str, str], chunk_size: int = CHUNK_SIZE, _store=None):
+        self._store = _store  # (StoreRoot, rel): upload on close instead of renaming
+        if _store is None:
+            self.path = Path(path)
+            self.partial = self.path.with_name(self.path.name + ".partial")
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = open(self.partial, "wb")
+        else:
+            self.path = self.partial = None
+            # Unnamed (unlinked on creation): a killed writer leaves nothing behind, and the
+            # store sees the shard only once it is complete.
+            self._file = tempfile.TemporaryFile(prefix="cnsv2-shard-")
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD, enable_data_crcs=True)
         self._writer.start(profile=PROFILE, library=LIBRARY)
         self._channels: dict[str, int] = {}
@@ -289,13 +298,34 @@ class ShardWriter:
         # the chunks of the others without decompressing them.
         self._writer.flush()
 
+    @classmethod
+    def to_root(cls, root, rel: str, provenance: dict[str, str], chunk_size: int = CHUNK_SIZE) -> "ShardWriter":
+        """A writer of the shard ``rel`` (e.g. ``shards/shard-00000.mcap``) of a dataset root
+        (:func:`cnsdata.storage.open_root`): ``NAME.partial`` and a rename in a local folder;
+        in a store, an unnamed temporary file uploaded whole by :meth:`close`. The bytes are
+        the same either way."""
+        from ..storage import open_root
+
+        root = open_root(root)
+        if root.is_local:
+            return cls(root.path / rel, provenance, chunk_size)
+        return cls(None, provenance, chunk_size, _store=(root, rel))
+
     def close(self) -> str:
-        """Finish, fsync, rename into place; returns the shard's sha256."""
+        """Finish, fsync, rename into place (or upload); returns the shard's sha256."""
         for scene_id, text in sorted(self._scenes.items()):
             self._writer.add_attachment(0, 0, scene_attachment_name(scene_id), "application/json", text.encode())
         self._writer.add_metadata("cnsv2.provenance", self._provenance)
         self._writer.finish()
         self._file.flush()
+        if self._store is not None:
+            root, rel = self._store
+            try:
+                self.sha256 = stream_sha256(self._file)
+                root.put_file(rel, self._file)
+            finally:
+                self._file.close()
+            return self.sha256
         os.fsync(self._file.fileno())
         self._file.close()
         self.sha256 = file_sha256(self.partial)
@@ -307,7 +337,8 @@ class ShardWriter:
         try:
             self._file.close()
         finally:
-            self.partial.unlink(missing_ok=True)
+            if self.partial is not None:
+                self.partial.unlink(missing_ok=True)
 
     def __enter__(self):
         return self

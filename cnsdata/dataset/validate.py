@@ -15,6 +15,11 @@ written can be validated):
 - DAgger shards: episodes have contiguous steps and consistent fields;
 - ``--deep N``: N random samples are re-rendered from their scene specs and compared with the
   stored images.
+
+A dataset in an object store (``s3://bucket/prefix``) is checked the same way: each listed
+shard is downloaded as it is (not from the shard cache, whose copies hold the manifest's bytes
+by construction) into a temporary folder and checked there; objects under ``shards/`` are
+listed for the missing and unlisted ones.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import sys
+import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -30,7 +36,8 @@ import numpy as np
 from ..errors import ShardError
 from ..fileio import file_sha256
 from ..geometry import Intrinsics, is_rotation, normalized_label, relative_pose
-from .manifest import SHARD_DIR, read_manifest
+from ..storage import add_storage_argument, open_root, parse_storage_options
+from .manifest import SHARD_DIR, read_manifest, shard_file, shard_rel
 from .shards import LIBRARY, REQUIRED_TOPICS, SCHEMAS, read_shard_info
 
 LABEL_TOL = 1e-6
@@ -198,6 +205,19 @@ def _check_shard_star(args):
     return check_shard(*args)
 
 
+def check_store_shard(root, name: str, expected_samples: int | None, expected_sha: str | None) -> ShardReport:
+    """:func:`check_shard` of a shard in an object store: its object downloaded as it is into a
+    temporary folder (removed afterwards). A store that cannot be read is a UserError."""
+    with tempfile.TemporaryDirectory(prefix="cnsv2-validate-") as tmp:
+        path = Path(tmp) / name
+        root.fetch(shard_rel(name), path)
+        return check_shard(str(path), expected_samples, expected_sha)
+
+
+def _check_store_shard_star(args):
+    return check_store_shard(*args)
+
+
 def deep_check(dataset_dir: Path, manifest, n: int, seed: int = 0) -> list[Problem]:
     """Re-render ``n`` random samples from their scene specs; compare with the stored images."""
     from ..sim.render import Renderer
@@ -217,7 +237,7 @@ def deep_check(dataset_dir: Path, manifest, n: int, seed: int = 0) -> list[Probl
             wanted = {i for i in picks if lo <= i < hi} if manifest.kind == "offline" else None
             if wanted is not None and not wanted:
                 continue
-            path = dataset_dir / SHARD_DIR / entry.name
+            path = shard_file(dataset_dir, entry)
             info = read_shard_info(path)
             for pos, s in enumerate(read_shard(path, decode_images=False)):
                 if wanted is not None and s.index not in wanted:
@@ -250,16 +270,18 @@ def deep_check(dataset_dir: Path, manifest, n: int, seed: int = 0) -> list[Probl
     return problems
 
 
-def validate(dataset_dir: str | Path, deep: int = 0, workers: int = 2) -> dict:
-    """Run every check; returns ``{"ok", "problems", "warnings", ...}`` (problems as dicts)."""
-    d = Path(dataset_dir)
-    manifest = read_manifest(d)
+def validate(dataset_dir, deep: int = 0, workers: int = 2) -> dict:
+    """Run every check; returns ``{"ok", "problems", "warnings", ...}`` (problems as dicts).
+    ``dataset_dir``: a folder, an object-store URL or a root (:func:`cnsdata.storage.open_root`)."""
+    root = open_root(dataset_dir)
+    d = root.path if root.is_local else root
+    manifest = read_manifest(root)
     problems: list[Problem] = []
     warnings: list[Problem] = []
-    shard_dir = d / SHARD_DIR
-    on_disk = {p.name for p in shard_dir.glob("*.mcap")} if shard_dir.is_dir() else set()
-    for p in sorted(shard_dir.glob("*.partial")) if shard_dir.is_dir() else []:
-        warnings.append(Problem(p.name, "leftover .partial file (an unfinished shard; not counted)"))
+    files = root.list_files(SHARD_DIR)
+    on_disk = {n for n in files if n.endswith(".mcap")}
+    for name in sorted(n for n in files if n.endswith(".partial")):
+        warnings.append(Problem(name, "leftover .partial file (an unfinished shard; not counted)"))
     listed = [e.name for e in manifest.shards]
     for name in sorted(on_disk - set(listed)):
         target = problems if manifest.complete else warnings
@@ -268,15 +290,18 @@ def validate(dataset_dir: str | Path, deep: int = 0, workers: int = 2) -> dict:
     for e in manifest.shards:
         if e.name not in on_disk:
             problems.append(Problem(e.name, "listed in dataset.json but the file is missing"))
+        elif root.is_local:
+            jobs.append((str(root.path / SHARD_DIR / e.name), e.samples, e.sha256))
         else:
-            jobs.append((str(shard_dir / e.name), e.samples, e.sha256))
+            jobs.append((root, e.name, e.samples, e.sha256))
+    check, check_star = (check_shard, _check_shard_star) if root.is_local else (check_store_shard, _check_store_shard_star)
     if workers > 1 and len(jobs) > 1:
         from ..sim._pybullet import quiet_worker
 
         with mp.get_context("spawn").Pool(min(workers, len(jobs)), initializer=quiet_worker) as pool:
-            reports = pool.map(_check_shard_star, jobs)
+            reports = pool.map(check_star, jobs)
     else:
-        reports = [check_shard(*j) for j in jobs]
+        reports = [check(*j) for j in jobs]
     # Dataset-wide: splits of scenes and meshes, and sample indices.
     scene_split: dict[str, tuple[str, str]] = {}
     mesh_split: dict[str, tuple[str, str]] = {}
@@ -310,14 +335,16 @@ def validate(dataset_dir: str | Path, deep: int = 0, workers: int = 2) -> dict:
 
 
 def configure_parser(p) -> None:
-    p.add_argument("dataset", help="dataset directory (holds dataset.json)")
+    p.add_argument("dataset", help="dataset directory (holds dataset.json), or object-store URL (s3://bucket/prefix)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of lines")
     p.add_argument("--deep", type=int, default=0, metavar="N", help="re-render N random samples and compare")
     p.add_argument("--workers", type=int, default=2, help="processes checking shards in parallel (default 2)")
+    add_storage_argument(p)
 
 
 def run(args) -> int:
-    result = validate(args.dataset, deep=args.deep, workers=args.workers)
+    root = open_root(args.dataset, parse_storage_options(args.storage_option))
+    result = validate(root, deep=args.deep, workers=args.workers)
     if args.json:
         print(json.dumps(result, indent=1))
     else:

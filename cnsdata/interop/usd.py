@@ -36,7 +36,7 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, UsdUtils, Vt
 from scipy.spatial.transform import Rotation
 
-from ..dataset.manifest import SHARD_DIR, read_manifest
+from ..dataset.manifest import read_manifest, shard_file
 from ..dataset.shards import iter_raw_groups, read_shard_info
 from ..errors import UserError
 from ..fileio import atomic_output, atomic_write_bytes
@@ -45,6 +45,7 @@ from ..sim.catalog import load_catalog
 from ..sim.render import FAR_PER_SCALE, NEAR_PER_SCALE
 from ..sim.scene import LightSpec, ObjectSpec, SceneSpec
 from ..sim.textures import texture_path
+from ..storage import add_storage_argument, open_root, parse_storage_options
 
 USD_SUFFIXES = (".usda", ".usd", ".usdc")
 HORIZONTAL_APERTURE = 20.955
@@ -499,8 +500,7 @@ def find_scene_sample(dataset_dir: str | Path, scene_id: str, sample_index: int 
     first sample, or sample ``sample_index`` (a dataset index), which must be of that scene.
     Problems are one-line :class:`UserError` naming the dataset."""
     m = read_manifest(dataset_dir)
-    shard_dir = Path(dataset_dir) / SHARD_DIR
-    infos = [(entry, read_shard_info(shard_dir / entry.name)) for entry in m.shards]
+    infos = [(entry, read_shard_info(shard_file(dataset_dir, entry))) for entry in m.shards]
     all_scenes = sorted({s for _, info in infos for s in info.scenes})
     sid = _scene_id_in(all_scenes, scene_id)
     if sid is None:
@@ -519,7 +519,7 @@ def find_scene_sample(dataset_dir: str | Path, scene_id: str, sample_index: int 
         if not candidates:
             raise UserError(f"no sample {sample_index} in the dataset ({m.num_samples} samples)", dataset_dir)
     for entry in candidates:
-        for rec, _, _ in iter_raw_groups(shard_dir / entry.name):
+        for rec, _, _ in iter_raw_groups(shard_file(dataset_dir, entry)):
             if sample_index is not None and rec["index"] != sample_index:
                 continue
             if rec["scene_id"] != sid:
@@ -537,15 +537,16 @@ def find_scene_sample(dataset_dir: str | Path, scene_id: str, sample_index: int 
 
 
 def configure_parser(parser) -> None:
-    parser.add_argument("dataset", help="dataset directory (holds dataset.json)")
+    parser.add_argument("dataset", help="dataset directory (holds dataset.json), or object-store URL (s3://bucket/prefix)")
     parser.add_argument("--scene", required=True, help="scene id, e.g. scene-0000003 (or its number, 3)")
     parser.add_argument("--out", required=True, help="USD file to write (.usda); textures go to FILE_textures/")
     parser.add_argument("--sample", type=int, default=None, metavar="INDEX",
                         help="dataset index of the sample whose cameras to export (default: the scene's first)")
+    add_storage_argument(parser)
 
 
 def run(args) -> int:
-    found = find_scene_sample(args.dataset, args.scene, args.sample)
+    found = find_scene_sample(open_root(args.dataset, parse_storage_options(args.storage_option)), args.scene, args.sample)
     cameras = {"desired": (found.T_world_des, found.K), "current": (found.T_world_cur, found.K)}
     info = {"dataset": str(args.dataset), "sample_index": found.index, "sample_id": found.sample_id}
     out = export_scene(found.spec, None, cameras, args.out, info)

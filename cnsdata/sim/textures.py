@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from ..errors import UserError
-from ..fileio import atomic_write_bytes, file_cache_key
+from ..fileio import atomic_write_bytes, cache_dir, file_cache_key
 
 PATTERNS = ("noise", "checker", "stripes", "gradient", "blobs", "cells")
 """Procedural pattern names, in the order :func:`sample_texture` indexes them."""
@@ -278,15 +278,6 @@ def _make_procedural(pattern: str, seed: int, size: int) -> np.ndarray:
 
 
 # --- files ---------------------------------------------------------------------------------
-
-
-def cache_dir() -> Path:
-    """Per-user cache folder of cnsdata (textures, converted meshes)."""
-    root = os.environ.get("CNSDATA_CACHE")
-    if root:
-        return Path(root)
-    xdg = os.environ.get("XDG_CACHE_HOME")
-    return (Path(xdg) if xdg else Path.home() / ".cache") / "cnsdata"
 
 
 def resolve_image_path(spec: TextureSpec) -> str:

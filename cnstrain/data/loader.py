@@ -31,6 +31,8 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from cnsdata.errors import UserError
+from cnsdata.objectcache import ObjectCache
+from cnsdata.storage import open_root, parse_storage_options
 
 from .augment import AugmentConfig
 from .order import EpochPlan, apportion, epoch_end, num_blocks, rank_length, slot_blocks
@@ -47,7 +49,8 @@ class LoaderConfig:
     """What the loader reads and how it orders, cuts and transforms it."""
 
     datasets: tuple[str, ...]
-    """Dataset directories (each holding a ``dataset.json``), e.g. offline then DAgger data."""
+    """Dataset directories (each holding a ``dataset.json``), e.g. offline then DAgger data, or
+    object-store URLs (``s3://bucket/prefix``)."""
     weights: tuple[float, ...] | None = None
     """Share of each dataset in an epoch. None: proportional to their sizes (every sample
     exactly once). Otherwise source s contributes ``round(w_s / sum(w) * epoch_samples)``
@@ -81,6 +84,18 @@ class LoaderConfig:
     ground-truth coarse correspondences ``match_xy`` (computed from the stored depth maps, see
     :func:`cnsdata.geometry.correspondence.coarse_matches`); None: none are computed and depth
     is not read."""
+    storage_options: tuple[str, ...] = ()
+    """``KEY=VALUE`` options of the object-store client for URL datasets
+    (:func:`cnsdata.storage.parse_storage_options`); the environment and ``~/.aws`` also apply."""
+    cache_dir: str | None = None
+    """Folder of the local cache of store shards (None: ``$CNSDATA_CACHE/shards``), shared by
+    the workers and by every run on the machine (:mod:`cnsdata.objectcache`)."""
+    cache_bytes: int | None = None
+    """Size limit of that cache; least recently used shards are evicted past it (None:
+    ``$CNSDATA_SHARD_CACHE_GB``, default 10 GiB). Give it at least two windows of shards."""
+    prefetch_windows: int = 1
+    """Windows ahead of the current one whose store shards a worker downloads in the
+    background (0: only the current window's)."""
 
     def __post_init__(self):
         if not self.datasets:
@@ -102,6 +117,8 @@ class LoaderConfig:
             raise ValueError(f"loader.image_size must be (height, width) in pixels, got {self.image_size}")
         if self.matches is not None and (len(self.matches) != 2 or min(self.matches) < 1):
             raise ValueError(f"loader.matches must be a patch grid (H16, W16), got {self.matches}")
+        if self.prefetch_windows < 0 or (self.cache_bytes is not None and self.cache_bytes < 0):
+            raise ValueError("loader.prefetch_windows and loader.cache_bytes must be >= 0")
 
     @classmethod
     def from_recipe(cls, recipe) -> "LoaderConfig":
@@ -118,7 +135,8 @@ class LoaderConfig:
         - ``augment``: the default :class:`AugmentConfig` when ``data.augment``, else None;
         - ``skip_corrupt``: ``data.skip_corrupt``;
         - ``matches``: the model's patch grid when the recipe needs ground-truth matches
-          (:attr:`~cnstrain.recipe.TrainRecipe.matches`), else None.
+          (:attr:`~cnstrain.recipe.TrainRecipe.matches`), else None;
+        - ``storage_options``: ``data.storage_options``.
 
         Everything else keeps the dataclass defaults (shuffled, CRCs checked, last batch kept);
         validation reads :meth:`for_validation` of the result."""
@@ -134,6 +152,7 @@ class LoaderConfig:
             augment=AugmentConfig() if d.augment else None,
             skip_corrupt=d.skip_corrupt,
             matches=(m.image_size // m.patch,) * 2 if recipe.matches else None,
+            storage_options=d.storage_options,
         )
 
     def for_validation(self) -> "LoaderConfig":
@@ -194,7 +213,9 @@ class ShardStream(IterableDataset):
         self.world_size = w if world_size is None else int(world_size)
         if not 0 <= self.rank < self.world_size:
             raise ValueError(f"rank {self.rank} is not in [0, {self.world_size})")
-        self.roots = [Path(d) for d in config.datasets]
+        options = parse_storage_options(config.storage_options)
+        self.roots = [open_root(d, options) for d in config.datasets]
+        self.cache = None if all(r.is_local for r in self.roots) else ObjectCache(config.cache_dir, config.cache_bytes)
         self.epoch = 0
         self.position = 0  # local: samples of this rank consumed in the current epoch
         self.stats = {"corrupt_shards": 0, "skipped_samples": 0, "bad_samples": 0}
@@ -212,13 +233,13 @@ class ShardStream(IterableDataset):
         if only is None and self._shared_snapshot():
             desc = [None]
             if self.rank == 0:
-                snap = take_snapshot(self.roots, self.split, c.validate_crcs, c.skip_corrupt)
+                snap = take_snapshot(self.roots, self.split, c.validate_crcs, c.skip_corrupt, cache=self.cache)
                 desc = [snap.describe()]
             torch.distributed.broadcast_object_list(desc, src=0)
             if self.rank == 0:
                 return snap
             only = desc[0]
-        return take_snapshot(self.roots, self.split, c.validate_crcs, c.skip_corrupt, only)
+        return take_snapshot(self.roots, self.split, c.validate_crcs, c.skip_corrupt, only, cache=self.cache)
 
     def _shared_snapshot(self) -> bool:
         if self.world_size == 1 or not (torch.distributed.is_available() and torch.distributed.is_initialized()):
@@ -351,9 +372,12 @@ class ShardStream(IterableDataset):
         epoch, start, end = self.epoch, self.position, self._end()
         view = StreamView(self.config, self.snapshot, self.rank, self.world_size, frozenset(self._corrupt_seen),
                           self.ring_table)
-        reader = SlotReader(view, self.plan(), epoch, (start, end, self.config.batch_size, worker, workers))
-        for begin, stop in slot_blocks(start, end, self.config.batch_size, worker, workers):
-            yield reader.batch(begin, stop)
+        reader = SlotReader(view, self.plan(), epoch, (start, end, self.config.batch_size, worker, workers), self.cache)
+        try:
+            for begin, stop in slot_blocks(start, end, self.config.batch_size, worker, workers):
+                yield reader.batch(begin, stop)
+        finally:
+            reader.close()
 
 
 class StreamLoader:

@@ -17,6 +17,7 @@ the file.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import mmap
 import os
@@ -204,7 +205,7 @@ class _Walker:
 
 
 def read_pairs(path: str | Path, want: set[int] | None = None, validate_crcs: bool = True, images: bool = True,
-               whole: bool = False, depth: bool = False):
+               whole: bool = False, depth: bool = False, file=None):
     """Read one shard: ``(found, count)`` where ``found[i] = (record, (current, desired))``
     for each wanted sample position i (file order; all when ``want`` is None), ``record`` the
     parsed ``/sample`` JSON and the images their ``foxglove.CompressedImage`` payloads (None
@@ -214,10 +215,14 @@ def read_pairs(path: str | Path, want: set[int] | None = None, validate_crcs: bo
     goes unseen; ``whole=True`` reads and checks every chunk anyway (the loader's skip-corrupt
     mode, whose decision to drop a shard must not depend on which samples a worker wants).
     With ``depth=True`` the payloads are ``(current, desired, current depth, desired depth)``
-    (``foxglove.RawImage``), and a sample without depth is an error."""
-    path = Path(path)
+    (``foxglove.RawImage``), and a sample without depth is an error.
+
+    ``file``: an open binary file of the shard to read instead of opening ``path`` (which then
+    only names it in errors: a store shard's URL, read from its cached copy)."""
+    if file is None:
+        path = Path(path)
     try:
-        with open(path, "rb") as f:
+        with (contextlib.nullcontext(file) if file is not None else open(path, "rb")) as f:
             size = os.fstat(f.fileno()).st_size
             if size < len(MAGIC):
                 raise ValueError("shorter than the MCAP magic")

@@ -3,6 +3,12 @@
 Which global positions belong to a worker comes from :mod:`.order`; this module turns them
 into shard reads (one sequential pass per shard of a window, undecoded payloads held until
 their batch is built) and batches (decode, resize, augment, collate).
+
+Shards of a dataset in an object store are read from the shard cache
+(:class:`cnsdata.objectcache.ObjectCache`, shared by the workers of the machine): when a
+worker starts on window w it has the shards of its next ``prefetch_windows`` windows
+downloaded in the background (two threads), so that a window's reads rarely wait for the
+store.
 """
 
 from __future__ import annotations
@@ -60,9 +66,13 @@ class SlotReader:
     or two of compressed payloads, whatever the dataset's size.
     """
 
-    def __init__(self, stream: StreamView, plan: EpochPlan, epoch: int, slot: tuple[int, int, int, int, int]):
+    def __init__(self, stream: StreamView, plan: EpochPlan, epoch: int, slot: tuple[int, int, int, int, int],
+                 cache=None):
         self.s, self.plan, self.epoch = stream, plan, epoch
         self.cfg = stream.config
+        self.cache = cache  # the ObjectCache of store shards (None: every source is local)
+        self._prefetch_pool = None
+        self._prefetched: set[str] = set()
         self.slot = slot  # (start, end, batch size, worker, workers): which positions are ours
         self.loaded: dict[int, dict[int, tuple | None]] = {}  # window -> global position -> payloads
         self.new_corrupt: list[tuple[str, str]] = []
@@ -73,10 +83,46 @@ class SlotReader:
         table = stream.ring_table
         self.buffers = None if info is None or table is None else WorkerBuffers(table[info.id], info.id)
 
-    def _load(self, w: int) -> None:
+    def _window_units(self, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(positions, units, offsets) of this worker's samples in window ``w``."""
         lo, hi = int(self.plan.window_starts[w]), int(self.plan.window_starts[w + 1])
         positions = slot_positions(lo, hi, *self.slot, self.s.rank, self.s.world_size)
         units, offs = self.plan.locate(positions)
+        return positions, units, offs
+
+    def _prefetch(self, w: int) -> None:
+        """Download in the background the store shards this worker reads in window ``w``."""
+        if self.cache is None or w >= self.plan.num_windows:
+            return
+        _positions, units, _offs = self._window_units(w)
+        for u in np.unique(units):
+            unit = self.plan.units[u]
+            ref = self.s.snapshot.shards[unit.source][unit.shard]
+            if ref.root is None or ref.sha256 in self._prefetched:
+                continue
+            self._prefetched.add(ref.sha256)
+            if self._prefetch_pool is None:
+                from concurrent.futures import ThreadPoolExecutor
+
+                self._prefetch_pool = ThreadPoolExecutor(2, thread_name_prefix="cnsv2-prefetch")
+            self._prefetch_pool.submit(self._fetch_quietly, ref)
+
+    def _fetch_quietly(self, ref) -> None:
+        try:
+            self.cache.ensure(ref.root, ref.rel, ref.sha256)
+        except Exception:  # noqa: BLE001 (the read of the shard meets the error again and reports it)
+            pass
+
+    def close(self) -> None:
+        """Stop the background downloads (those under way finish into the cache)."""
+        if self._prefetch_pool is not None:
+            self._prefetch_pool.shutdown(wait=False, cancel_futures=True)
+            self._prefetch_pool = None
+
+    def _load(self, w: int) -> None:
+        for ahead in range(self.cfg.prefetch_windows + 1):  # this window's other shards too
+            self._prefetch(w + ahead)
+        positions, units, offs = self._window_units(w)
         got: dict[int, tuple | None] = {}
         for u in np.unique(units):
             unit = self.plan.units[u]
@@ -99,8 +145,13 @@ class SlotReader:
         # A worker that wants every sample of a shard (one worker, or a window's last shard)
         # reads it whole: no message indexes to consult.
         wanted = None if len(want) == ref.samples else set(want)
-        found, count = read_pairs(ref.path, wanted, self.cfg.validate_crcs, whole=self.cfg.skip_corrupt,
-                                  depth=self.cfg.matches is not None)
+        if ref.root is None:
+            found, count = read_pairs(ref.path, wanted, self.cfg.validate_crcs, whole=self.cfg.skip_corrupt,
+                                      depth=self.cfg.matches is not None)
+        else:
+            with self.cache.open(ref.root, ref.rel, ref.sha256) as f:
+                found, count = read_pairs(ref.path, wanted, self.cfg.validate_crcs, whole=self.cfg.skip_corrupt,
+                                          depth=self.cfg.matches is not None, file=f)
         if count != ref.samples:
             raise ShardError(f"holds {count} samples but the manifest lists {ref.samples}", ref.path)
         return {want[o]: payload for o, payload in found.items()}

@@ -40,13 +40,16 @@ def prepare_dagger(recipe: TrainRecipe) -> None:
     """Create the DAgger dataset's (empty) manifest, so the loader can list the live source
     before the first shard arrives. ``dagger.out`` must be a live ``[[data.sources]]`` entry."""
     from cnsdata.dataset.dagger import ensure_manifest, load_dagger_recipe
+    from cnsdata.storage import open_root, parse_storage_options, same_location
 
     dg = recipe.dagger
-    if not any(Path(s.path).resolve() == Path(dg.out).resolve() and s.live for s in recipe.data.sources):
+    if not any(same_location(s.path, dg.out) and s.live for s in recipe.data.sources):
         raise UserError(f"dagger.out {dg.out!r} must also be a [[data.sources]] entry with live = true")
     data_recipe, settings = load_dagger_recipe(dg.recipe)
-    Path(dg.out).mkdir(parents=True, exist_ok=True)
-    ensure_manifest(Path(dg.out), data_recipe, settings)
+    out = open_root(dg.out, parse_storage_options(recipe.data.storage_options))
+    if out.is_local:
+        out.path.mkdir(parents=True, exist_ok=True)
+    ensure_manifest(out, data_recipe, settings)
 
 
 def collector_command(recipe: TrainRecipe, run_dir: Path) -> list[str]:
@@ -56,6 +59,8 @@ def collector_command(recipe: TrainRecipe, run_dir: Path) -> list[str]:
            "--workers", str(dg.workers)]
     if dg.episodes:
         cmd += ["--episodes", str(dg.episodes)]
+    for item in recipe.data.storage_options:
+        cmd += ["--storage-option", item]
     return cmd
 
 

@@ -76,7 +76,7 @@ LAYERS = {"base": 0, "geometry": 1, "sim": 2, "control": 2, "dataset": 3, "inter
 """cnsdata's layers (its __init__ docstring states the rule): a module imports only from its own
 layer and lower ones; sim and control share a rank and never import each other."""
 
-BASE = {"__init__", "__version__", "__doc__", "errors", "fileio", "config", "png"}
+BASE = {"__init__", "__version__", "__doc__", "errors", "fileio", "config", "png", "storage", "objectcache"}
 
 
 def _layer(module: str) -> str:
