@@ -81,14 +81,17 @@ class ObjectCache:
             if self._touch(path):  # another process fetched it while we waited
                 return path
             tmp_dir = self.dir / "tmp"
-            tmp_dir.mkdir(parents=True, exist_ok=True)
+            for d in (tmp_dir, path.parent):
+                d.mkdir(parents=True, exist_ok=True)
             fd, name = tempfile.mkstemp(prefix=f"{sha256[:16]}.", dir=tmp_dir)
             os.close(fd)
             try:
-                root.fetch(rel, Path(name), sha256)
+                try:
+                    root.fetch(rel, Path(name), sha256)
+                except FileNotFoundError:
+                    raise ShardError("the object is missing (listed in the manifest, not in the store)",
+                                     root.where(rel)) from None
                 os.replace(name, path)
-            except FileNotFoundError:
-                raise ShardError("the object is missing (listed in the manifest, not in the store)", root.where(rel)) from None
             finally:
                 Path(name).unlink(missing_ok=True)
             self.downloads += 1

@@ -1,6 +1,6 @@
 """What the tests share: the tiny datasets several files read, each generated once a session,
-the texture cache of the tests that render, and tests/ on sys.path for the helper modules
-(netconfig, livedata).
+the texture cache of the tests that render, the S3-compatible server of the store tests, and
+tests/ on sys.path for the helper modules (netconfig, livedata, s3server).
 
 The folders mirror the code's layers (docs/architecture.md): base, geometry, sim, dataset,
 interop, loader, model, train, evaluate, cli.
@@ -10,6 +10,7 @@ The shared datasets are read-only: a test that changes one works on a copy
 """
 
 import hashlib
+import os
 import sys
 from pathlib import Path
 
@@ -18,7 +19,7 @@ import pytest
 TESTS = Path(__file__).resolve().parent
 ROOT = TESTS.parent
 if str(TESTS) not in sys.path:
-    sys.path.insert(0, str(TESTS))  # netconfig, livedata
+    sys.path.insert(0, str(TESTS))  # netconfig, livedata, s3server
 
 TINY = ROOT / "recipes" / "data" / "tiny.toml"
 
@@ -61,3 +62,29 @@ def shared_cache(tmp_path_factory, monkeypatch):
     """A texture/catalog cache of the session's own (``CNSDATA_CACHE``), shared by its tests:
     ``pytestmark = pytest.mark.usefixtures("shared_cache")``."""
     monkeypatch.setenv("CNSDATA_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
+
+
+@pytest.fixture(scope="session")
+def s3(tmp_path_factory):
+    """The session's S3-compatible server (tests/s3server.py: SeaweedFS on loopback ports),
+    with its credentials and endpoint in the environment (AWS_ACCESS_KEY_ID, ..., the standard
+    way) for the rest of the session. Without the store extra the tests that take it skip,
+    saying why; under ``make test`` (CNSV2_REQUIRE_STORE_TESTS=1) that is a failure instead."""
+    from s3server import REQUIRE_ENV, S3Server, missing_requirements
+
+    why = missing_requirements()
+    if why:
+        if os.environ.get(REQUIRE_ENV):
+            pytest.fail(why)
+        pytest.skip(why)
+    server = S3Server(tmp_path_factory.mktemp("s3"))
+    server.start()
+    env = pytest.MonkeyPatch()
+    for key, value in server.env().items():
+        env.setenv(key, value)
+    try:
+        yield server
+    finally:
+        env.undo()
+        server.close()
+
