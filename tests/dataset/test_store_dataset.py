@@ -41,8 +41,8 @@ def one_line_error(capsys) -> str:
 
 @pytest.fixture(scope="module")
 def built(s3):
-XX
-    given as --storage-option rather than by the environment."""
+    """tiny_dataset's recipe generated into the store, the endpoint given as --storage-option
+    rather than by the environment."""
     url = s3.url("generated")
     env = pytest.MonkeyPatch()
     env.delenv("AWS_ENDPOINT_URL")
