@@ -26,9 +26,10 @@ install-test: $(VENV)/.installed-test
 demo: install
 	DEMO=$(DEMO) BIN=$(BIN) bash scripts/demo.sh
 
-# pytest exits 5 when it collects nothing: that counts as a failure, not a pass.
+# pytest exits 5 when it collects nothing: that counts as a failure, not a pass. The store
+# tests (an S3-compatible server from the test extra) must run here, not skip.
 test: install-test
-	$(BIN)/python -m pytest -q -m "not slow"; rc=$$?; \
+	CNSV2_REQUIRE_STORE_TESTS=1 $(BIN)/python -m pytest -q -m "not slow"; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: no tests were collected" >&2; exit 1; fi; exit $$rc
 
 clean-demo:

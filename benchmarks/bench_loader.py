@@ -1,6 +1,6 @@
 """Streaming-loader throughput beside two references measured in the same run, same samples.
 
-    .venv/bin/python benchmarks/bench_loader.py [--root /tmp/cnsv2-bench-loader] [--epochs 1] [--repeats 3] [--copies 10]
+    .venv/bin/python benchmarks/bench_loader.py [--root /tmp/cnsv2-bench-loader] [--epochs 1] [--repeats 3] [--copies 10] [--no-store]
 
 For each resolution (128 and 224 px) it builds, once, a dataset of 320 samples under
 ``--root`` (tiny recipe, 10 shards of 32, png) and lists it ``--copies`` times per epoch (the
@@ -15,6 +15,13 @@ dominate). Then it prints samples per second of
   with the same collation, through a DataLoader with W workers, once decoding with OpenCV and
   once with the project's decoder;
 * ``cnstrain``: ShardStream + StreamLoader with W workers (shuffled, CRCs checked);
+* ``cnstrain, store``: the same dataset uploaded to a local S3-compatible server (SeaweedFS
+  from the test extra, started by this script on loopback ports, tests/s3server.py) and read
+  through the loader's shard cache: *warm* (the cache filled by an earlier run, as every epoch
+  after a run's first) over the same long epoch as the local rows, and *cold* (a fresh cache
+  each run: every shard downloaded) over a single pass of the dataset, beside the local loader
+  over that same single pass (the listed copies share their bytes, hence their cache entries,
+  so a long epoch would be cold for its first tenth only);
 
 each over ``--epochs`` epochs with fresh workers per epoch (both loaders pay the same start
 cost). Columns: *x ceiling* over the OpenCV ceiling; *x own ceil.* over the project decoder's;
@@ -189,6 +196,8 @@ def _peak_rss_kib() -> float:
 
 
 def child(spec: dict) -> dict:
+    import shutil
+
     import torch
     import webdataset as wds
     from torch.utils.data import DataLoader
@@ -209,7 +218,9 @@ def child(spec: dict) -> dict:
                 first = first or (time.perf_counter(), n)
     else:
         size = tuple(spec["size"]) if spec.get("size") else None
-        cfg = LoaderConfig(tuple(spec["datasets"]), batch_size=BATCH, image_size=size, seed=0)
+        if spec.get("fresh_cache"):
+            shutil.rmtree(spec["cache_dir"], ignore_errors=True)
+        cfg = LoaderConfig(tuple(spec["datasets"]), batch_size=BATCH, image_size=size, seed=0, cache_dir=spec.get("cache_dir"))
         loader = StreamLoader(ShardStream(cfg, split=None), num_workers=workers)
         for _ in range(epochs):
             for batch in loader:
@@ -230,8 +241,45 @@ def child(spec: dict) -> dict:
 
 
 def run_child(spec: dict) -> dict:
-    out = subprocess.run([sys.executable, __file__, "--child", json.dumps(spec)], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, __file__, "--child", json.dumps(spec)], capture_output=True, text=True, check=True,
+                         env={**os.environ, **spec.get("env", {})})
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def start_store(root: Path):
+    """A SeaweedFS S3 server for the store rows (None when the store extra or the server is
+    missing: the rows are left out, with the reason)."""
+    sys.path.insert(0, str(REPO / "tests"))
+    from s3server import S3Server, missing_requirements
+
+    why = missing_requirements()
+    if why:
+        print(f"store rows left out: {why}")
+        return None
+    import shutil
+
+    shutil.rmtree(root, ignore_errors=True)
+    server = S3Server(root)
+    server.start()
+    os.environ.update(server.env())  # this process uploads; the children read
+    return server
+
+
+def store_runs(server, ds: Path, px: int, root: Path, copies: int) -> dict:
+    """Upload ``ds`` and fill a warm cache once; the store rows of one resolution."""
+    from s3server import upload_dataset
+
+    url = upload_dataset(ds, f"s3://cnsv2-test/bench{px}")
+    warm, cold = str(root / f"cache{px}-warm"), str(root / f"cache{px}-cold")
+    env = server.env()
+    run_child({"kind": "cnstrain", "datasets": [url], "workers": 0, "epochs": 1, "cache_dir": warm, "env": env})
+    return {
+        ("cnstrain, store, warm cache", 0): {"kind": "cnstrain", "datasets": [url] * copies, "workers": 0, "cache_dir": warm, "env": env},
+        ("cnstrain, store, warm cache", 2): {"kind": "cnstrain", "datasets": [url] * copies, "workers": 2, "cache_dir": warm, "env": env},
+        ("cnstrain ShardStream, 1 pass", 2): {"kind": "cnstrain", "datasets": [str(ds)], "workers": 2},
+        ("cnstrain, store, cold, 1 pass", 2): {"kind": "cnstrain", "datasets": [url], "workers": 2, "cache_dir": cold,
+                                               "fresh_cache": True, "env": env},
+    }
 
 
 def main() -> None:
@@ -240,6 +288,7 @@ def main() -> None:
     p.add_argument("--epochs", type=int, default=1)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--copies", type=int, default=10, help="list each dataset this many times per epoch (longer epochs)")
+    p.add_argument("--no-store", action="store_true", help="leave out the object-store rows")
     p.add_argument("--child", help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.child:
@@ -249,6 +298,7 @@ def main() -> None:
     import torch
 
     root = Path(a.root)
+    server = None if a.no_store else start_store(root / "s3")
     print(
         f"machine: {os.cpu_count()} cores, torch {torch.__version__}, opencv {cv2.__version__}; batch {BATCH}, "
         f"{a.epochs} epochs per run, best of {a.repeats} interleaved rounds; load average {os.getloadavg()[0]:.1f}"
@@ -270,6 +320,8 @@ def main() -> None:
         }
         if px == 224:
             runs[("cnstrain, resized to 128", 2)] = {"kind": "cnstrain", "datasets": [str(ds)] * a.copies, "workers": 2, "size": [128, 128]}
+        if server is not None:
+            runs.update(store_runs(server, ds, px, root, a.copies))
         best: dict = {}
         ceiling, ceiling_cpu, own, own_cpu = 0.0, float("inf"), 0.0, float("inf")
         for _ in range(a.repeats):  # interleaved, so load changes on a shared machine hit all alike
@@ -301,11 +353,20 @@ def main() -> None:
                 f"{r['cpu_us']:>11.0f}{r['main_mib']:>10.0f}{r['worker_mib']:>12.0f}"
                 f"{r['first_ms']:>16.0f}{r['steady'] / ceiling:>16.2f}"
             )
+        if server is not None:
+            local = {w: best[("cnstrain ShardStream", w)]["rate"] for w in (0, 2)}
+            warm = {w: best[("cnstrain, store, warm cache", w)]["rate"] for w in (0, 2)}
+            cold, one = best[("cnstrain, store, cold, 1 pass", 2)]["rate"], best[("cnstrain ShardStream, 1 pass", 2)]["rate"]
+            print(f"  store / local disk, same decoder: warm cache {warm[0] / local[0]:.2f} (0 workers), "
+                  f"{warm[2] / local[2]:.2f} (2 workers); cold cache, one pass, 2 workers: {cold / one:.2f} "
+                  f"({cold:.0f} against {one:.0f} samples/s)")
     ds = root / "ds224"
     print("\npeak memory as the epoch grows (224 px, 2 workers, 1 epoch):")
     for copies in (1, 4):
         r = run_child({"kind": "cnstrain", "datasets": [str(ds)] * copies, "workers": 2, "epochs": 1})
         print(f"  {r['samples']:>6} samples per epoch: main {r['main_mib']:.0f} MiB, largest worker {r['worker_mib']:.0f} MiB")
+    if server is not None:
+        server.close()
 
 
 if __name__ == "__main__":

@@ -4,8 +4,9 @@ Layers, lowest first; a module imports only from its own layer and the layers be
 (tests/cli/test_packaging.py checks every import, lazy ones included):
 
 1. base, the modules at the top: ``errors``, ``fileio`` (atomic writes, hashes), ``config``
-   (TOML recipes, ``--set``), ``png`` (the shards' and textures' encoder). They import
-   nothing of cnsdata but each other and ``__version__``.
+   (TOML recipes, ``--set``), ``png`` (the shards' and textures' encoder), ``storage`` (a
+   dataset's root: a folder or an object-store prefix), ``objectcache`` (the local cache of
+   store shards). They import nothing of cnsdata but each other and ``__version__``.
 2. ``geometry/``: poses, intrinsics, PBVS, labels (docs/geometry.md); numpy only.
 3. ``sim/``: the simulated world: mesh ``catalog``, ``textures``, ``scene`` assembly, pose
    ``sampling``, ``camera``, the seed scheme and drawing (``draw``), the pybullet ``render``er.

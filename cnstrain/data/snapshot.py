@@ -152,8 +152,11 @@ def take_snapshot(
 
         cache = ObjectCache()
     shards, corrupt = [], {}
+    manifests: dict[str, object] = {}  # a location listed twice is read once (one store request)
     for s, root in enumerate(roots):
-        manifest = read_manifest(root)
+        if root.url not in manifests:
+            manifests[root.url] = read_manifest(root)
+        manifest = manifests[root.url]
         listed = {e.name: e for e in manifest.shards}
         if only is None:
             entries = list(manifest.shards)

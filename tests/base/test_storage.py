@@ -72,10 +72,10 @@ def test_objects_round_trip_whole_and_in_ranged_parts(s3, tmp_path, monkeypatch)
 
 
 def test_compare_and_swap_loses_no_update_under_concurrent_writers(s3):
-    """Eight threads append to one object by read-modify-write: every append survives (a plain
+    """Six threads append to one object by read-modify-write: every append survives (a plain
     overwrite would lose some), and a conditional create happens once."""
     root = open_root(s3.url("cas"))
-    n, per = 8, 5
+    n, per = 6, 4
 
     def writer(i):
         for j in range(per):

@@ -68,6 +68,10 @@ def test_validate_and_inspect_read_the_store(built, tiny_dataset, capsys):
     store, local = collect(built)["summary"], collect(tiny_dataset)["summary"]
     assert store.pop("dataset") == built and local.pop("dataset") == str(tiny_dataset)
     assert store == local
+    from cnsdata.interop.usd import find_scene_sample
+
+    a, b = find_scene_sample(built, "3", 7), find_scene_sample(tiny_dataset, "3", 7)  # export-usd's reading
+    assert a.spec == b.spec and a.sample_id == b.sample_id and (a.T_world_cur == b.T_world_cur).all()
 
 
 def test_validate_catches_a_damaged_and_a_missing_object(s3, tiny_dataset, capsys):

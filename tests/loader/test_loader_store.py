@@ -105,3 +105,22 @@ def test_a_server_stopped_mid_epoch_costs_retries_not_the_run(s3, tiny_dataset, 
             restart.join()
     assert got == reference
     assert storage.retries() > retried
+
+
+def test_a_damaged_object_is_a_corrupt_shard_naming_its_url(s3, tiny_dataset, tmp_path):
+    from cnsdata.errors import ShardError
+    from cnsdata.storage import open_root
+
+    url = upload_dataset(tiny_dataset, s3.url("damaged"))
+    root = open_root(url)
+    data = bytearray(root.read_bytes("shards/shard-00001.mcap"))
+    data[-100] ^= 0xFF  # one flipped byte, in the summary section: no CRC there, the sha256 sees it
+    root.write_bytes("shards/shard-00001.mcap", bytes(data))
+    cfg = LoaderConfig((url,), batch_size=4, seed=0, cache_dir=str(tmp_path))
+    with pytest.raises(ShardError, match=rf"^{url}/shards/shard-00001.mcap: object's sha256 .* differs from the manifest"):
+        [b for b in StreamLoader(ShardStream(cfg, None))]
+    skipping = StreamLoader(ShardStream(LoaderConfig((url,), batch_size=4, seed=0, cache_dir=str(tmp_path),
+                                                     skip_corrupt=True), None))
+    with pytest.warns(RuntimeWarning, match="shard-00001"):
+        ids = [i for b in skipping for i in b["sample_id"]]
+    assert len(ids) == 24 and skipping.stats["corrupt_shards"] == 1
