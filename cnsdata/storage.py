@@ -237,6 +237,9 @@ class StoreRoot:
             cfg = {"retries": {"max_attempts": 1, "mode": "standard"}, "connect_timeout": 5, "read_timeout": 60}
             cfg.update(opts.pop("config_kwargs", {}) or {})
             opts["config_kwargs"] = cfg
+            # No cached listings: a size or an existence must be what the store says now
+            # (other writers change the prefix while this process runs).
+            opts.setdefault("use_listings_cache", False)
         try:
             fs = cls(skip_instance_cache=True, **opts)
         except TypeError as exc:
@@ -397,33 +400,34 @@ class StoreRoot:
 
     def fetch(self, rel: str, dest: Path, sha256: str | None = None) -> str:
         """Download the object ``rel`` into the local file ``dest`` (whole, or in ranged
-        requests of :data:`PART_BYTES` when larger, each retried on its own); returns the
-        sha256 of its bytes. With ``sha256``, bytes that hash otherwise are a ShardError naming
-        the URL (damaged, or replaced after it was listed) and ``dest`` is removed."""
-        size = self._call("look for the object", rel, lambda: self.fs.info(self.key(rel)))["size"]
-        h = hashlib.sha256()
-        starts = list(range(0, max(int(size), 1), PART_BYTES))
+        requests of :data:`PART_BYTES`, 4 at a time, when larger; each request retried on its
+        own); returns the sha256 of its bytes. With ``sha256``, bytes that hash otherwise are a
+        ShardError naming the URL (damaged, or replaced after it was listed) and ``dest`` is
+        removed. A missing object is FileNotFoundError."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        key = self.key(rel)
+        size = int(self._call("look for the object", rel, lambda: self.fs.info(key))["size"])
 
         def part(start: int) -> bytes:
             end = min(start + PART_BYTES, size)
-            if len(starts) == 1:
-                return self._call("read the object", rel, lambda: self.fs.cat_file(self.key(rel)))
-            return self._call("read the object", rel, lambda: self.fs.cat_file(self.key(rel), start=start, end=end))
+            return self._call("read the object", rel, lambda: self.fs.cat_file(key, start=start, end=end))
 
+        h = hashlib.sha256()
         try:
             with open(dest, "wb") as out:
-                if len(starts) == 1:
-                    blocks: Iterable[bytes] = [part(0)]
+                if size <= PART_BYTES:
+                    blocks: Iterable[bytes] = [self._call("read the object", rel, lambda: self.fs.cat_file(key))]
                 else:
-                    from concurrent.futures import ThreadPoolExecutor
-
                     pool = ThreadPoolExecutor(4)
-                    blocks = pool.map(part, starts)
-                for block in blocks:
-                    h.update(block)
-                    out.write(block)
-                if len(starts) > 1:
-                    pool.shutdown()
+                    blocks = pool.map(part, range(0, size, PART_BYTES))  # in order, 4 in flight
+                try:
+                    for block in blocks:
+                        h.update(block)
+                        out.write(block)
+                finally:
+                    if size > PART_BYTES:
+                        pool.shutdown(cancel_futures=True)
         except BaseException:
             Path(dest).unlink(missing_ok=True)
             raise
