@@ -350,6 +350,12 @@ class StoreRoot:
         return {e["name"].rstrip("/").rsplit("/", 1)[-1]: int(e.get("size") or 0)
                 for e in entries if e.get("type") == "file"}
 
+    def find(self, rel_dir: str) -> list[str]:
+        """Paths, relative to ``rel_dir``, of every object below it (at any depth)."""
+        base = self.key(rel_dir).rstrip("/") + "/"
+        keys = self._call("list the objects", rel_dir, lambda: self.fs.find(base))
+        return sorted(k[len(base):] for k in keys if k.startswith(base))
+
     def write_bytes(self, rel: str, data: bytes, if_match: str | None = None, create: bool = False) -> None:
         """Put ``data`` as the whole object ``rel``. ``if_match``: only if the object's ETag is
         still that one; ``create``: only if there is no such object. A failed condition raises

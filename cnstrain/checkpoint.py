@@ -6,6 +6,13 @@ position, best validation loss, the resolved recipe). It is written as a tempora
 fsynced, marked ``COMPLETE`` last, and renamed into place; only folders with the marker count.
 The last ``keep_last`` and the best (lowest validation loss) are kept. Every ``.pt`` file holds
 tensors and plain containers only and loads with ``torch.load(weights_only=True)``.
+
+With ``train.checkpoint_store`` (an object-store URL) every checkpoint is also uploaded there,
+``URL/checkpoints/step-N/FILE``, its ``COMPLETE`` marker last (:func:`push_checkpoint`; pruned
+alike, the marker deleted first), and a run that starts where its run directory has no newer
+checkpoint (another node, a lost disk) downloads the store's latest complete one first
+(:func:`pull_checkpoint`). The store then holds what resuming needs; metrics, TensorBoard
+files and plots stay in the local run directory.
 """
 
 from __future__ import annotations
@@ -138,3 +145,62 @@ def prune(run_dir: str | Path, keep_last: int, best_step: int | None) -> None:
             shutil.rmtree(p, ignore_errors=True)
     for p in d.glob(".tmp-*"):
         shutil.rmtree(p, ignore_errors=True)
+
+
+# ------------------------------------------------------------------ a copy in an object store
+
+
+def store_checkpoints(store) -> list[str]:
+    """Names (``step-N``) of the complete checkpoints in a store root, oldest first."""
+    names = {k.split("/", 1)[0] for k in store.find("checkpoints") if k.endswith(f"/{MARKER}")}
+    return sorted((n for n in names if n.startswith(PREFIX) and n[len(PREFIX):].isdigit()), key=lambda n: int(n[len(PREFIX):]))
+
+
+def push_checkpoint(store, ckpt: Path) -> None:
+    """Upload the complete checkpoint folder ``ckpt`` to the store root: each file whole, the
+    ``COMPLETE`` marker last, so that the store counts it only once all of it is there."""
+    rel = f"checkpoints/{ckpt.name}"
+    for p in sorted(ckpt.iterdir()):
+        if p.name != MARKER:
+            store.write_bytes(f"{rel}/{p.name}", p.read_bytes())
+    store.write_bytes(f"{rel}/{MARKER}", (ckpt / MARKER).read_bytes())
+
+
+def prune_store(store, keep: set[str]) -> None:
+    """Delete the store's checkpoints not named in ``keep`` (the marker first: a checkpoint
+    being deleted is never complete)."""
+    for name in store_checkpoints(store):
+        if name not in keep:
+            files = store.find(f"checkpoints/{name}")
+            store.delete(f"checkpoints/{name}/{MARKER}")
+            for f in files:
+                if f != MARKER:
+                    store.delete(f"checkpoints/{name}/{f}")
+
+
+def pull_checkpoint(store, run_dir: str | Path) -> Path | None:
+    """Download the store's latest complete checkpoint into the run directory when it is newer
+    than the run's own latest (or the run has none); returns its folder, or None when nothing
+    was newer. Written as a temporary folder and renamed, like a saved checkpoint."""
+    names = store_checkpoints(store)
+    local = latest_checkpoint(run_dir)
+    if not names or (local is not None and step_of(local) >= int(names[-1][len(PREFIX):])):
+        return None
+    name = names[-1]
+    d = checkpoint_dir(run_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    final, tmp = d / name, d / f".tmp-pull-{name}-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    for f in store.find(f"checkpoints/{name}"):
+        if "/" not in f:
+            (tmp / f).write_bytes(store.read_bytes(f"checkpoints/{name}/{f}"))
+    _fsync_tree(tmp)
+    if final.exists():  # another rank on this machine pulled it first, or an incomplete local one
+        if (final / MARKER).is_file():
+            shutil.rmtree(tmp)
+            return final
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    fsync_dir(d)
+    return final

@@ -194,8 +194,15 @@ class TrainConfig:
     it is spent the run checkpoints and stops before ``steps``; the schedule still follows
     ``steps``. A budget makes the stopping step depend on the machine, so such a run is not
     reproducible step for step."""
+    checkpoint_store: str = optional_key("")
+    """An object-store URL (``s3://bucket/runs/NAME``) that every checkpoint is also uploaded
+    to; a run whose run directory has no newer checkpoint (another node, a lost disk) resumes
+    from the store's latest (cnstrain/checkpoint.py). Client options: ``data.storage_options``.
+    Empty: checkpoints stay local."""
 
     def __post_init__(self):
+        if self.checkpoint_store and "://" not in self.checkpoint_store:
+            raise ValueError(f"train.checkpoint_store must be an object-store URL (s3://bucket/prefix), got {self.checkpoint_store!r}")
         if self.max_minutes < 0:
             raise ValueError(f"train.max_minutes must be >= 0, got {self.max_minutes}")
         for name in ("steps", "batch_size", "grad_accum", "log_every", "checkpoint_every", "keep_last", "val_batches"):

@@ -23,7 +23,8 @@ from pathlib import Path
 
 import torch
 
-from ..checkpoint import latest_checkpoint, load_checkpoint, prune, save_checkpoint
+from ..checkpoint import (complete_checkpoints, latest_checkpoint, load_checkpoint, prune, prune_store, pull_checkpoint,
+                          push_checkpoint, save_checkpoint)
 from ..model import CNSNet
 from ..recipe import TrainRecipe
 from .collectors import prepare_dagger, start_collectors, stop_collectors, trainer_threads
@@ -93,6 +94,11 @@ class Trainer:
         self.bar = None  # the progress bar, from fit on
         self.params: list[torch.nn.Parameter] = []  # the trainable ones, from fit on
         self.step, self.best_val, self.best_step, self.spent_s = 0, None, None, 0.0
+        self.store = None  # train.checkpoint_store's root: a copy of every checkpoint
+        if t.checkpoint_store:
+            from cnsdata.storage import open_root, parse_storage_options
+
+            self.store = open_root(t.checkpoint_store, parse_storage_options(recipe.data.storage_options))
 
     # ------------------------------------------------------------------ the run
 
@@ -137,6 +143,10 @@ class Trainer:
         ``train.init_from`` / ``init_modules``, load those weights and write them as checkpoint
         0 (a resume, and DAgger collectors, start from it); or keep the seeded initialisation."""
         t, main = self.recipe.train, self.dist.main
+        if self.store is not None:  # every rank: ranks on other machines have no run directory
+            pulled = pull_checkpoint(self.store, self.run_dir)
+            if pulled is not None and main:
+                print(f"cnstrain fit: took {pulled.name} from {self.store}")
         ckpt = latest_checkpoint(self.run_dir)
         if ckpt is not None:
             state = load_checkpoint(ckpt, self.model, self.optimizer, self.scaler)
@@ -148,7 +158,7 @@ class Trainer:
         elif t.init_from or t.init_modules:
             fresh = load_initial_weights(self.model, self.recipe)
             if main:
-                save_checkpoint(self.run_dir, 0, self.model, self.optimizer, self.scaler, self.state())
+                self.save()
                 parts = ([t.init_from] if t.init_from else []) + list(t.init_modules)
                 print(f"cnstrain fit: {self.recipe.name} starts from the weights of {', '.join(parts)}"
                       + (f" (fresh: {', '.join(fresh)})" if fresh else ""))
@@ -269,6 +279,14 @@ class Trainer:
     def checkpoint(self) -> None:
         """Checkpoint ``self.step`` (rank 0; older ones pruned, the best kept); all ranks wait."""
         if self.dist.main:
-            save_checkpoint(self.run_dir, self.step, self.model, self.optimizer, self.scaler, self.state())
-            prune(self.run_dir, self.recipe.train.keep_last, self.best_step)
+            self.save()
         self.dist.barrier()
+
+    def save(self) -> None:
+        """Write checkpoint ``self.step`` and prune the older ones; with
+        ``train.checkpoint_store``, upload it and prune the store alike."""
+        path = save_checkpoint(self.run_dir, self.step, self.model, self.optimizer, self.scaler, self.state())
+        prune(self.run_dir, self.recipe.train.keep_last, self.best_step)
+        if self.store is not None:
+            push_checkpoint(self.store, path)
+            prune_store(self.store, {p.name for p in complete_checkpoints(self.run_dir)})

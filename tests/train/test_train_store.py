@@ -1,6 +1,7 @@
-"""Training on a dataset in an object store (a real S3-compatible server): a fit killed and
-resumed matches, bit for bit, an uninterrupted fit on the local copy; ``cnstrain dagger``
-appends to a live DAgger dataset in the store that a stream picks up at its epoch boundaries."""
+"""Training on a dataset in an object store (a real S3-compatible server): a fit with its data
+and its checkpoints there, killed and resumed on another run directory, matches bit for bit an
+uninterrupted fit on the local copy; ``cnstrain dagger`` appends to a live DAgger dataset in the
+store that a stream picks up at its epoch boundaries."""
 
 import os
 import signal
@@ -13,7 +14,7 @@ import torch
 
 from cnsdata.dataset.manifest import read_manifest
 from cnsdata.dataset.validate import validate
-from cnstrain.checkpoint import complete_checkpoints, latest_checkpoint
+from cnstrain.checkpoint import complete_checkpoints
 from cnstrain.data import LoaderConfig, ShardStream
 
 from netconfig import SMALL_NET  # noqa: E402
@@ -26,8 +27,15 @@ TINY_P = ROOT / "recipes/train/tiny-P.toml"
 pytestmark = pytest.mark.store
 
 
-def test_fit_killed_and_resumed_on_store_data_matches_a_local_fit(s3, tiny32_dataset, tmp_path):
+def test_fit_killed_and_resumed_elsewhere_from_the_store_matches_a_local_fit(s3, tiny32_dataset, tmp_path):
+    """Data and checkpoints in the store: a fit killed mid-run resumes in an empty run
+    directory (another machine) from the store's latest checkpoint, and ends bit for bit where
+    an uninterrupted fit on the local copy of the data ends."""
+    from cnsdata.storage import open_root
+    from cnstrain.checkpoint import store_checkpoints
+
     url = upload_dataset(tiny32_dataset, s3.url("fit"))
+    ckpts = s3.url("fit-run")
     steps = 6
     common = ["train.steps=6", "train.checkpoint_every=1"]
     env = {**os.environ, "CNSDATA_CACHE": str(tmp_path / "cache")}
@@ -35,22 +43,28 @@ def test_fit_killed_and_resumed_on_store_data_matches_a_local_fit(s3, tiny32_dat
     reference = subprocess.Popen(cli(ref, overrides(tiny32_dataset, *common)), stdout=subprocess.DEVNULL,
                                  stderr=subprocess.DEVNULL, env=env)
     run = tmp_path / "run"
-    sets = overrides(url, *common)
+    sets = overrides(url, *common, f'train.checkpoint_store="{ckpts}"')
     proc = subprocess.Popen(cli(run, sets), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    store = open_root(ckpts)
     deadline = time.time() + 120
-    while time.time() < deadline and not (complete_checkpoints(run) and latest_checkpoint(run).name >= "step-00000003"):
-        time.sleep(0.05)
+    while time.time() < deadline and not (store_checkpoints(store) and store_checkpoints(store)[-1] >= "step-00000003"):
+        time.sleep(0.1)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert reference.wait(120) == 0
-    killed_at = int(latest_checkpoint(run).name.split("-")[1])
+    killed_at = int(store_checkpoints(store)[-1].split("-")[1])
     assert 3 <= killed_at < steps
-    subprocess.run(cli(run, sets), check=True, capture_output=True, env=env)
-    assert losses(run) == losses(ref) and [s for s, *_ in losses(run)] == list(range(1, steps + 1))
-    (w_run, o_run), (w_ref, o_ref) = final_state(run), final_state(ref)
+    elsewhere = tmp_path / "elsewhere"  # no run directory: everything comes from the store
+    out = subprocess.run(cli(elsewhere, sets), check=True, capture_output=True, text=True, env=env)
+    assert f"resuming {elsewhere} from step {killed_at}" in out.stdout
+    assert losses(elsewhere) == [row for row in losses(ref) if row[0] > killed_at]
+    assert [row for row in losses(run) if row[0] <= killed_at] == [row for row in losses(ref) if row[0] <= killed_at]
+    (w_run, o_run), (w_ref, o_ref) = final_state(elsewhere), final_state(ref)
     assert w_run.keys() == w_ref.keys() and all(torch.equal(w_run[k], w_ref[k]) for k in w_ref)
     for a, b in zip(o_run["state"].values(), o_ref["state"].values()):
         assert all(torch.equal(a[k], b[k]) for k in b)
+    assert store_checkpoints(store) == [p.name for p in complete_checkpoints(elsewhere)][-3:]  # pruned alike
+    assert store_checkpoints(store)[-1] == f"step-{steps:08d}"
 
 
 @pytest.fixture
