@@ -1,6 +1,7 @@
 """Streaming-loader throughput beside two references measured in the same run, same samples.
 
-    .venv/bin/python benchmarks/bench_loader.py [--root /tmp/cnsv2-bench-loader] [--epochs 1] [--repeats 3] [--copies 10] [--no-store]
+    .venv/bin/python benchmarks/bench_loader.py [--root /tmp/cnsv2-bench-loader] [--epochs 1] [--repeats 3] [--copies 10]
+                                                [--sizes 128,224] [--no-store]
 
 For each resolution (128 and 224 px) it builds, once, a dataset of 320 samples under
 ``--root`` (tiny recipe, 10 shards of 32, png) and lists it ``--copies`` times per epoch (the
@@ -288,6 +289,7 @@ def main() -> None:
     p.add_argument("--epochs", type=int, default=1)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--copies", type=int, default=10, help="list each dataset this many times per epoch (longer epochs)")
+    p.add_argument("--sizes", default="128,224", help="image resolutions to run, comma-separated (default 128,224)")
     p.add_argument("--no-store", action="store_true", help="leave out the object-store rows")
     p.add_argument("--child", help=argparse.SUPPRESS)
     a = p.parse_args()
@@ -303,7 +305,7 @@ def main() -> None:
         f"machine: {os.cpu_count()} cores, torch {torch.__version__}, opencv {cv2.__version__}; batch {BATCH}, "
         f"{a.epochs} epochs per run, best of {a.repeats} interleaved rounds; load average {os.getloadavg()[0]:.1f}"
     )
-    for px in (128, 224):
+    for px in [int(x) for x in a.sizes.split(",")]:
         ds = build(root, px)
         shards = raw_samples(ds)
         n = sum(len(r) for r in shards)
@@ -360,7 +362,7 @@ def main() -> None:
             print(f"  store / local disk, same decoder: warm cache {warm[0] / local[0]:.2f} (0 workers), "
                   f"{warm[2] / local[2]:.2f} (2 workers); cold cache, one pass, 2 workers: {cold / one:.2f} "
                   f"({cold:.0f} against {one:.0f} samples/s)")
-    ds = root / "ds224"
+    ds = build(root, 224)
     print("\npeak memory as the epoch grows (224 px, 2 workers, 1 epoch):")
     for copies in (1, 4):
         r = run_child({"kind": "cnstrain", "datasets": [str(ds)] * copies, "workers": 2, "epochs": 1})
