@@ -89,7 +89,7 @@ def test_validate_catches_a_damaged_and_a_missing_object(s3, tiny_dataset, capsy
     assert any(ln.startswith("shard-00001.mcap") and "corrupt" in ln.lower() for ln in lines), lines
     assert "shard-00002.mcap: listed in dataset.json but the file is missing" in lines
     assert not any("shard-00000" in ln or "shard-00003" in ln for ln in lines)
-    assert f"{url}: 3 problem(s)" in out.err or "problem(s)" in out.err
+    assert f"cnsdata validate: {url}: " in out.err and "problem(s)" in out.err
 
 
 def test_sigkill_mid_build_then_rerun_gives_the_same_bytes(s3, tiny_dataset):
