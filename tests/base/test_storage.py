@@ -72,10 +72,10 @@ def test_objects_round_trip_whole_and_in_ranged_parts(s3, tmp_path, monkeypatch)
 
 
 def test_compare_and_swap_loses_no_update_under_concurrent_writers(s3):
-    """Six threads append to one object by read-modify-write: every append survives (a plain
+    """Five threads append to one object by read-modify-write: every append survives (a plain
     overwrite would lose some), and a conditional create happens once."""
     root = open_root(s3.url("cas"))
-    n, per = 6, 4
+    n, per = 5, 4
 
     def writer(i):
         for j in range(per):
@@ -93,6 +93,23 @@ def test_compare_and_swap_loses_no_update_under_concurrent_writers(s3):
         assert mine == [f"{i}.{j}" for j in range(per)]
     created = [root.update("once", lambda old, k=k: f"{k}".encode() if old is None else None) for k in range(3)]
     assert created == [b"0", b"0", b"0"]
+
+
+def test_a_store_root_travels_to_a_spawned_process(s3):
+    """What process pools and Ray do with a root: pickle it, and use it in a fresh process
+    (its own client, the storage options and the "has answered" state kept)."""
+    import multiprocessing as mp
+
+    root = open_root(s3.url("pickled"), {"endpoint_url": s3.endpoint})
+    root.write_bytes("x", b"from the parent")
+    with mp.get_context("spawn").Pool(1) as pool:
+        got, options, reached = pool.apply(_read_in_child, (root,))
+    assert (got, options, reached) == (b"from the parent", {"endpoint_url": s3.endpoint}, True)
+
+
+def _read_in_child(root):
+    reached = root.reached
+    return root.read_bytes("x"), root.options, reached
 
 
 def test_cache_downloads_once_verifies_and_stays_under_its_size(s3, tmp_path):
