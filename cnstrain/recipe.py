@@ -26,7 +26,9 @@ class DataSource:
     """One dataset directory (holding dataset.json) and its share of each epoch."""
 
     path: str
-    """Dataset directory, relative to the working directory (or absolute)."""
+    """Dataset directory, relative to the working directory (or absolute), or an object-store
+    URL (``s3://bucket/prefix``; ``data.storage_options`` and the environment configure the
+    client)."""
     weight: float = 1.0
     """Mixing weight: the share of an epoch's samples drawn from this source."""
     live: bool = False
@@ -58,8 +60,15 @@ class DataConfig:
     """Compute each sample's ground-truth coarse correspondences from its stored depth (the
     datasets need ``output.store_depth``) and log the validation match accuracy; implied by
     ``loss.matching`` > 0."""
+    storage_options: tuple[str, ...] = optional_key(())
+    """``KEY=VALUE`` options of the object-store client for URL sources (and the DAgger
+    output), as ``--storage-option`` takes them, e.g. ``["endpoint_url=http://host:8333"]``;
+    credentials are better left to the environment or ``~/.aws``."""
 
     def __post_init__(self):
+        for item in self.storage_options:
+            if "=" not in item or not item.split("=", 1)[0].strip():
+                raise ValueError(f"data.storage_options: {item!r} is not of the form KEY=VALUE")
         if not self.sources:
             raise ValueError("data.sources: at least one [[data.sources]] table is needed")
         if not 0 <= self.workers <= 64:
@@ -200,8 +209,15 @@ class TrainConfig:
     it is spent the run checkpoints and stops before ``steps``; the schedule still follows
     ``steps``. A budget makes the stopping step depend on the machine, so such a run is not
     reproducible step for step."""
+    checkpoint_store: str = optional_key("")
+    """An object-store URL (``s3://bucket/runs/NAME``) that every checkpoint is also uploaded
+    to; a run whose run directory has no newer checkpoint (another node, a lost disk) resumes
+    from the store's latest (cnstrain/checkpoint.py). Client options: ``data.storage_options``.
+    Empty: checkpoints stay local."""
 
     def __post_init__(self):
+        if self.checkpoint_store and "://" not in self.checkpoint_store:
+            raise ValueError(f"train.checkpoint_store must be an object-store URL (s3://bucket/prefix), got {self.checkpoint_store!r}")
         if self.max_minutes < 0:
             raise ValueError(f"train.max_minutes must be >= 0, got {self.max_minutes}")
         for name in ("steps", "batch_size", "grad_accum", "log_every", "checkpoint_every", "keep_last", "val_batches"):
