@@ -35,14 +35,47 @@ from .policy import Observation
 DETECTORS = ("sift", "orb")
 
 
-class FeatureMatcher:
-    """SIFT or ORB keypoints, ratio-test matches and the RANSAC essential-matrix inliers."""
+class KeypointMatcher:
+    """What the feature policies need of a matcher: ``set_desired(rgb)`` once an episode,
+    ``match(rgb)`` each step (pixel coordinates [N, 2] of matched points in the current and the
+    desired image, the project's pixel convention), and the RANSAC essential-matrix inliers
+    (OpenCV), which every matcher shares. ``name`` prefixes the policy's (``NAME-pbvs``).
+    Learned matchers live in cnstrain (they need torch): :mod:`cnstrain.evaluate.learned`."""
+
+    name = "keypoints"
+    ransac_px = 1.0
+
+    def set_desired(self, rgb: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def match(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+    def essential_inliers(self, p_c: np.ndarray, p_d: np.ndarray, K: np.ndarray):
+        """(E, inlier mask) of x_d^T E x_c = 0, or (None, None) when RANSAC finds nothing."""
+        if len(p_c) < 5:
+            return None, None
+        try:
+            E, mask = cv2.findEssentialMat(p_c, p_d, K, method=cv2.USAC_MAGSAC, prob=0.999, threshold=self.ransac_px)
+        except cv2.error:  # degenerate samples (e.g. all points nearly identical)
+            return None, None
+        if E is None or E.shape != (3, 3) or mask is None:  # several solutions come stacked: keep the first
+            if E is not None and E.shape[0] > 3 and E.shape[1] == 3:
+                E = E[:3]
+            else:
+                return None, None
+        return E, mask.ravel().astype(bool)
+
+
+class FeatureMatcher(KeypointMatcher):
+    """SIFT or ORB keypoints and ratio-test matches."""
 
     def __init__(self, detector: str = "sift", ratio: float = 0.8, max_features: int = 2000,
                  ransac_px: float = 1.0, min_side: int = 256):
         if detector not in DETECTORS:
             raise ValueError(f"detector must be one of {DETECTORS}, got {detector!r}")
-        self.detector_name, self.ratio = detector, ratio
+        self.name = self.detector_name = detector
+        self.ratio = ratio
         self.ransac_px, self.min_side = ransac_px, min_side
         if detector == "sift":
             self.detector = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=0.02)
@@ -79,27 +112,13 @@ class FeatureMatcher:
                 id_.append(pair[0].trainIdx)
         return pts_c[ic].reshape(-1, 2), pts_d[id_].reshape(-1, 2)
 
-    def essential_inliers(self, p_c: np.ndarray, p_d: np.ndarray, K: np.ndarray):
-        """(E, inlier mask) of x_d^T E x_c = 0, or (None, None) when RANSAC finds nothing."""
-        if len(p_c) < 5:
-            return None, None
-        try:
-            E, mask = cv2.findEssentialMat(p_c, p_d, K, method=cv2.USAC_MAGSAC, prob=0.999, threshold=self.ransac_px)
-        except cv2.error:  # degenerate samples (e.g. all points nearly identical)
-            return None, None
-        if E is None or E.shape != (3, 3) or mask is None:  # several solutions come stacked: keep the first
-            if E is not None and E.shape[0] > 3 and E.shape[1] == 3:
-                E = E[:3]
-            else:
-                return None, None
-        return E, mask.ravel().astype(bool)
-
 
 class _FeaturePolicy:
     uses_images = True
 
-    def __init__(self, detector: str = "sift", min_matches: int = 8, **matcher_kw):
-        self.matcher = FeatureMatcher(detector, **matcher_kw)
+    def __init__(self, detector: str = "sift", min_matches: int = 8, matcher: KeypointMatcher | None = None,
+                 **matcher_kw):
+        self.matcher = FeatureMatcher(detector, **matcher_kw) if matcher is None else matcher
         self.min_matches = min_matches
         self.last_failed = False
         self.last_matches = 0
@@ -121,7 +140,7 @@ class FeaturePBVS(_FeaturePolicy):
 
     def __init__(self, detector: str = "sift", min_matches: int = 8, **kw):
         super().__init__(detector, min_matches, **kw)
-        self.name = f"{detector}-pbvs"
+        self.name = f"{self.matcher.name}-pbvs"
 
     def estimate_pose(self, obs: Observation) -> np.ndarray | None:
         """``T_des_cur`` in metres, or None without enough inliers."""
@@ -162,7 +181,7 @@ class FeatureIBVS(_FeaturePolicy):
 
     def __init__(self, detector: str = "sift", min_matches: int = 8, **kw):
         super().__init__(detector, min_matches, **kw)
-        self.name = f"{detector}-ibvs"
+        self.name = f"{self.matcher.name}-ibvs"
 
     def act(self, obs: Observation) -> np.ndarray:
         self.last_failed = False

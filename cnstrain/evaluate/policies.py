@@ -5,7 +5,9 @@ A POLICY argument is one of:
 - a baseline name: ``pbvs-oracle`` (PBVS on the true pose, the ceiling), ``hybrid-oracle``
   (the hybrid law on the true pose, :mod:`.oracles`), ``canonical-oracle``
   (a perfect canonical-camera policy, see :mod:`.oracles`), ``sift-pbvs``, ``orb-pbvs``,
-  ``sift-ibvs``, ``orb-ibvs`` (:mod:`cnsdata.control.baselines`);
+  ``sift-ibvs``, ``orb-ibvs`` (:mod:`cnsdata.control.baselines`), ``xfeat-pbvs``,
+  ``xfeat-turns-pbvs``, ``xfeat-lighterglue-pbvs`` (learned features, the optional extra ``pretrained``:
+  :mod:`.learned`);
 - a training run directory (its latest complete checkpoint), a checkpoint folder
   (``RUN/checkpoints/step-N``) or a ``model.safetensors`` file: the neural policy.
 
@@ -23,7 +25,9 @@ from cnsdata.control.baselines import BASELINES
 from cnsdata.errors import UserError
 
 ORACLES = ("pbvs-oracle", "hybrid-oracle", "canonical-oracle")
-NAMES = ORACLES + tuple(BASELINES)
+LEARNED_BASELINES = ("xfeat-pbvs", "xfeat-turns-pbvs", "xfeat-lighterglue-pbvs")
+"""The learned-feature baselines (:mod:`.learned`; they need torch and the extra ``pretrained``)."""
+NAMES = ORACLES + tuple(BASELINES) + LEARNED_BASELINES
 
 
 @dataclass(frozen=True)
@@ -78,6 +82,10 @@ def resolve_model_path(arg: str) -> Path:
 
 
 def make_spec(policy: str, **options) -> PolicySpec:
+    if policy in LEARNED_BASELINES:
+        from cnstrain.model.xfeat import xfeat_module
+
+        xfeat_module(f"the {policy} baseline")  # a missing extra fails here, before any worker starts
     if policy in NAMES:
         return PolicySpec(policy, **options)
     return PolicySpec(str(resolve_model_path(policy)), **options)
@@ -99,6 +107,13 @@ def build_policy(spec: PolicySpec):
         policy = CanonicalOracle(aware=spec.focal_aware)
     elif spec.policy in BASELINES:
         policy = BASELINES[spec.policy]()
+    elif spec.policy in LEARNED_BASELINES:
+        import torch
+
+        from .learned import build_learned_baseline
+
+        torch.set_num_threads(max(1, spec.torch_threads))
+        policy = build_learned_baseline(spec.policy)
     else:
         import torch
 

@@ -21,7 +21,7 @@ from .fine import FineCNN, Fusion
 from .align import map_points, robust_map, turn_map, warp_to_current
 from .matching import MatchingTransformer, score_matrix, true_score_matrix
 from .refine import FineMatcher, argmax_centres, local_expectation, lucas_kanade_polish, plane_polish
-from .pretrained import PretrainedBackbone, TimmViTB16, load_timm_vit_b16
+from .pretrained import pretrained_backbone
 from .representation import representation_channels, representation_M, representation_P, representation_S
 from .rope import patch_positions
 from .velocity import velocity
@@ -78,12 +78,8 @@ class CNSNet(nn.Module):
     def __init__(self, config: ModelConfig, load_pretrained: bool = True):
         super().__init__()
         self.config = c = config
-        grid = c.image_size // c.patch
-        if c.pretrained_backbone:
-            vit = (load_timm_vit_b16(c.pretrained_backbone, c.pretrained_depth, grid) if load_pretrained
-                   else TimmViTB16(c.pretrained_depth, grid).requires_grad_(False))
-            self.backbone = PretrainedBackbone(vit, c.width)
-        else:
+        self.backbone = pretrained_backbone(c, load_pretrained)
+        if self.backbone is None:
             self.backbone = RopeViT(c.width, c.depth, c.heads, c.patch, c.mlp_ratio, c.rope_theta)
             if c.freeze_backbone:
                 self.backbone.requires_grad_(False)

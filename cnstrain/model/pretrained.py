@@ -1,4 +1,6 @@
-"""A larger pretrained ViT as the frozen coarse-feature backbone, read from a local file.
+"""A larger pretrained ViT as the frozen coarse-feature backbone, read from a local file (and
+:func:`pretrained_backbone`, which builds whichever pretrained backbone a config asks for: this
+ViT, or XFeat from its installed wheel, :mod:`cnstrain.model.xfeat`).
 
 The paper uses AM-RADIOv2.5 ViT-B/16. The practical case supported here is a timm ViT-B/16
 state dict (``vit_base_patch16_224`` layout) in a local .safetensors or .pth file: nothing is
@@ -188,17 +190,40 @@ def load_timm_vit_b16(path: str | Path, depth: int, grid: int) -> TimmViTB16:
 
 
 class PretrainedBackbone(nn.Module):
-    """A frozen :class:`TimmViTB16` and a trainable projection 768 -> ``width``:
-    [B, 3, H, W] -> [B, H16 * W16, width]."""
+    """A frozen pretrained encoder (its patch features [B, N, D], D = ``encoder.out_dim``; its
+    ``mean`` / ``std`` the normalisation it expects) and a trainable projection D -> ``width``:
+    [B, 3, H, W] -> [B, H16 * W16, width]. The encoder is the submodule ``name``: "vit" for
+    :class:`TimmViTB16`, "xfeat" for :class:`cnstrain.model.xfeat.XFeatPatches`."""
 
-    def __init__(self, vit: TimmViTB16, width: int):
+    def __init__(self, encoder: nn.Module, width: int, name: str = "vit"):
         super().__init__()
-        self.vit = vit.requires_grad_(False)
-        self.proj = nn.Linear(VIT_B_WIDTH, width)
-        self.mean, self.std = vit.mean, vit.std
+        self.encoder_name = name
+        self.add_module(name, encoder.requires_grad_(False))
+        self.proj = nn.Linear(encoder.out_dim, width)
+        self.mean, self.std = encoder.mean, encoder.std
         self.out_dim = width
+
+    @property
+    def encoder(self) -> nn.Module:
+        return getattr(self, self.encoder_name)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
-            f = self.vit(x)
+            f = self.encoder(x)
         return self.proj(f)
+
+
+def pretrained_backbone(config, load: bool = True) -> PretrainedBackbone | None:
+    """The frozen pretrained backbone a :class:`~cnstrain.model.config.ModelConfig` asks for,
+    None when it asks for none (the small ViT). ``load=False``: the architecture with empty
+    weights, for a saved model to fill."""
+    if not config.pretrained:
+        return None
+    if config.pretrained_kind == "xfeat":
+        from .xfeat import XFeatPatches
+
+        return PretrainedBackbone(XFeatPatches(config.patch, load), config.width, "xfeat")
+    grid = config.image_size // config.patch
+    vit = (load_timm_vit_b16(config.pretrained_backbone, config.pretrained_depth, grid) if load
+           else TimmViTB16(config.pretrained_depth, grid).requires_grad_(False))
+    return PretrainedBackbone(vit, config.width)
