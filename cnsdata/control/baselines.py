@@ -17,6 +17,9 @@ are moved +0.5 px into the project's pixel convention (docs/geometry.md).
   L(s, d*) and L(s*, d*) (Malis's choice, which behaves better than either alone for large
   motions).
 
+The policies take any :class:`KeypointMatcher` (``matcher=``): the learned-feature ones
+(XFeat, which needs torch) are in :mod:`cnstrain.evaluate.learned` and reuse this pipeline.
+
 When too few matches survive (``min_matches``), a policy returns zero velocity and sets
 ``last_failed``; the closed loop counts those steps, and an episode that never recovers fails
 by the step limit.
