@@ -1,6 +1,6 @@
 """The CNSv2 policy network, one file per stage (see docs/model.md):
 
-rope (2-D axial RoPE) -> backbone (patch-16 ViT) | pretrained (timm ViT-B/16 adapter)
+rope (2-D axial RoPE) -> backbone (patch-16 ViT) | pretrained (timm ViT-B/16 adapter) | xfeat (XFeat, from its wheel)
 -> matching (self/cross transformer, score matrix) -> representation (P, S, M)
 -> fine (CNN + fusion) -> controller -> network (CNSNet); velocity (sigma, decoding);
 serialization (save_model / load_model).
