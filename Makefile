@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 PIP    := $(BIN)/python -m pip install --constraint constraints.txt
 DEMO   ?= demo
 
-CHAIN  ?= recipes/chains/cpu-P-near-error-short-plane.toml
+CHAIN  ?= recipes/chains/cpu-P-wide1-plane.toml
 
 .PHONY: demo test install install-test clean-demo reproduce
 

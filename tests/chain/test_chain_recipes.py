@@ -16,7 +16,7 @@ from cnstrain.cli import main
 from cnstrain.recipe import load_train_recipe
 
 ROOT = Path(__file__).resolve().parents[2]
-SHIPPED = "recipes/chains/cpu-P-near-error-short-plane.toml"
+SHIPPED = "recipes/chains/cpu-P-wide1-plane.toml"
 EVAL = '[[steps]]\neval = "pbvs-oracle"\nbench = "manifests/benchmarks/sim-v1-near.json"\nout = "results/x"\n'
 FIT = '[[steps]]\nfit = "recipes/train/tiny-P.toml"\n'
 
@@ -72,15 +72,21 @@ def test_the_shipped_chain_prints_its_commands_on_a_clean_clone(clean_clone, cap
     out = capsys.readouterr().out.splitlines()
     notes = [ln for ln in out if ln.startswith("# [")]
     commands = [ln for ln in out if not ln.startswith("#")]
-    assert len(notes) == len(commands) == 20 and all(n.endswith(": to run") for n in notes)
+    assert len(notes) == len(commands) == 45 and all(n.endswith(": to run") for n in notes)
     fits = [c.split()[2] for c in commands if c.startswith("cnstrain fit ")]
     assert fits == [f"recipes/train/{n}.toml" for n in ("cpu-P-near", "cpu-P-near-dagger", "cpu-P-near-teacher",
-                                                        "cpu-P-near-truth", "cpu-P-near-refine", "cpu-P-near-error-short")]
+                                                        "cpu-P-near-truth", "cpu-P-near-refine", "cpu-P-near-error-short",
+                                                        "cpu-P-wide1")]
     assert commands[0].startswith("cnsdata generate recipes/data/cpu-128-near.toml --out data/cpu-128-near")
     assert "cnstrain dagger --run runs/cpu-P-near --out data/cpu-128-near-dagger" in commands[3]
-    assert commands[-1].startswith("cnstrain export runs/cpu-P-near-error-short --out policies/cpu-P-near-error-short-plane")
-    assert "--model refine_lk=true --model refine_plane=true" in commands[-1]
-    assert sum(c.startswith("cnstrain eval ") for c in commands) == 9
+    predecessor = next(c for c in commands if "--out policies/cpu-P-near-error-short-plane" in c)
+    assert predecessor.startswith("cnstrain export runs/cpu-P-near-error-short ")
+    assert "--model refine_lk=true --model refine_plane=true" in predecessor
+    assert commands[-1].startswith("cnstrain export runs/cpu-P-wide1 --out policies/cpu-P-wide1-plane")
+    assert "--model refine_lk=true --model refine_plane=true --model turn_select=aligned" in commands[-1]
+    wide = [c for c in commands if c.startswith("cnstrain eval --policy runs/export/cpu-P-wide1-plane ")]
+    assert len(wide) == 11  # every benchmark set
+    assert sum(c.startswith("cnstrain eval ") for c in commands) == 9 + 11 + 8
     assert not (clean_clone / "runs").exists()
 
 
@@ -100,7 +106,7 @@ def test_the_shipped_chain_runs_the_stages_its_weights_came_from(clean_clone):
     recorded = set().union(*(_recorded_hashes(json.loads(p.read_text())) for p in (ROOT / "policies").glob("*/card.json")))
     steps = build_steps(load_chain_recipe(SHIPPED), SHIPPED)
     hashed = [s for s in steps if s.kind in ("generate", "fit", "dagger")]
-    assert len(hashed) == 9
+    assert len(hashed) == 12
     assert [s.name for s in hashed if s.recipe_hash not in recorded] == []
 
 

@@ -1,0 +1,119 @@
+"""The shipped policy's speed where it runs: ``act()`` inside the closed loop of a benchmark set.
+
+``bench_model.py`` times one forward on a fixed pair; a policy that aligns the pair
+(``model.align_passes``) does more on some steps than on others (the quarter-turn search every
+``search_every`` steps, a second pass when the tracked turn moves), and the ground-plane polish
+costs what ECC needs to converge on the images it is given. This benchmark runs whole episodes
+of a committed benchmark set with one or more policies, one torch thread and one OpenCV thread,
+and reports per policy the mean wall time of ``act()`` per step (rendering and the loop are not
+counted), the frames per second that makes, and where the time goes: the coarse matching and
+alignment (``CNSNet._align``, or backbone and matcher without alignment), the refiner, the
+polish, the controller and the rest (resize, denormalisation, gravity centres, the hybrid law).
+The policies run one after the other on the same episodes, so on a shared machine run them in
+one call and compare their ratios.
+
+    .venv/bin/python benchmarks/bench_policy_loop.py                       # the shipped policy, 3 episodes of sim-v1-near
+    .venv/bin/python benchmarks/bench_policy_loop.py --policy policies/cpu-P-wide1-plane \\
+        --policy policies/cpu-P-near-error-short-plane --bench manifests/benchmarks/sim-v1-cns.json --episodes 0,1,2
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from collections import defaultdict
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+SHIPPED = "policies/cpu-P-wide1-plane"
+
+
+class Timers:
+    """Wall-clock totals of wrapped callables, by name."""
+
+    def __init__(self):
+        self.total = defaultdict(float)
+
+    def wrap(self, owner, attr: str, key: str):
+        fn = getattr(owner, attr)
+
+        def timed(*args, **kwargs):
+            t = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.total[key] += time.perf_counter() - t
+
+        setattr(owner, attr, timed)
+
+
+def time_policy(path: str, bench, episodes: list[int], renderer) -> dict:
+    import cnstrain.model.network as network
+    from cnstrain.evaluate.loop import run_episode
+    from cnstrain.evaluate.policies import build_policy, make_spec
+
+    policy = build_policy(make_spec(path))
+    inner = getattr(policy, "policy", policy)  # the NeuralPolicy inside the loop's Kalman wrapper
+    model = inner.model
+    timers = Timers()
+    saved = {name: getattr(network, name) for name in ("plane_polish", "lucas_kanade_polish")}
+    try:
+        timers.wrap(network, "plane_polish", "polish")
+        timers.wrap(network, "lucas_kanade_polish", "polish")
+        if model.config.align_passes:
+            timers.wrap(model, "_align", "matching")
+        else:
+            timers.wrap(model, "backbone", "matching")
+            timers.wrap(model, "matcher", "matching")
+        if getattr(model, "refiner", None) is not None:
+            timers.wrap(model.refiner, "forward", "refiner")
+        timers.wrap(model, "_control", "controller")
+        timers.wrap(inner, "act", "act")
+        steps = 0
+        for e in episodes:
+            steps += run_episode(policy, bench.episodes[e], renderer, bench.recipe.loop).steps
+    finally:
+        for name, fn in saved.items():
+            setattr(network, name, fn)
+    ms = {k: v / steps * 1000 for k, v in timers.total.items()}
+    ms["rest"] = ms["act"] - sum(v for k, v in ms.items() if k != "act")
+    return {"steps": steps, "ms": ms, "fps": 1000.0 / ms["act"]}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--policy", action="append", help=f"policy folder or run (repeatable; default {SHIPPED})")
+    p.add_argument("--bench", default="manifests/benchmarks/sim-v1-near.json")
+    p.add_argument("--episodes", default="0,1,2", help="comma-separated episode indices of the set")
+    p.add_argument("--threads", type=int, default=1, help="torch and OpenCV threads")
+    a = p.parse_args(argv)
+
+    import cv2
+    import torch
+
+    from cnsdata.sim.render import Renderer
+    from cnstrain.evaluate.bench import load_benchmark
+
+    torch.set_num_threads(a.threads)
+    cv2.setNumThreads(a.threads)
+    bench = load_benchmark(a.bench)
+    cam = bench.recipe.camera
+    renderer = Renderer(cam.width, cam.height, engine=bench.recipe.renderer)
+    episodes = [int(e) for e in a.episodes.split(",")]
+    print(f"# act() in the closed loop: {a.bench}, episodes {a.episodes}, {a.threads} thread(s), "
+          f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}\n")
+    print("| policy | steps | act ms | FPS | matching ms | refiner ms | polish ms | controller ms | rest ms |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for path in a.policy or [SHIPPED]:
+        r = time_policy(path, bench, episodes, renderer)
+        m = r["ms"]
+        print(f"| `{path}` | {r['steps']} | {m['act']:.1f} | {r['fps']:.1f} | {m.get('matching', 0):.1f} | "
+              f"{m.get('refiner', 0):.1f} | {m.get('polish', 0):.1f} | {m.get('controller', 0):.1f} | {m['rest']:.1f} |",
+              flush=True)
+
+
+if __name__ == "__main__":
+    main()
