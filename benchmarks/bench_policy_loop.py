@@ -38,7 +38,11 @@ class Timers:
         self.total = defaultdict(float)
 
     def wrap(self, owner, attr: str, key: str):
+        import torch
+
         fn = getattr(owner, attr)
+        if isinstance(fn, torch.nn.Module):  # a submodule: time its forward (called through __call__)
+            owner, attr, fn = fn, "forward", fn.forward
 
         def timed(*args, **kwargs):
             t = time.perf_counter()

@@ -2,7 +2,7 @@
 # The main job on the built-in defaults, as `make demo` runs it: build the tiny dataset from
 # the built-in catalog, validate and inspect it, train the tiny P policy, and run the
 # closed-loop benchmark for it and for the oracle; then the shipped CPU-trained policy
-# (policies/, made by `cnstrain chain recipes/chains/cpu-P-near-error-short-plane.toml`) on a
+# (policies/, made by `cnstrain chain recipes/chains/cpu-P-wide1-plane.toml`) on a
 # few near episodes beside the oracle. Everything lands under $DEMO (default demo/).
 set -euo pipefail
 BIN=${BIN:-.venv/bin}
@@ -29,10 +29,10 @@ step "5/6 closed loop: cnstrain eval on 4 episodes of $BENCH (the demo policy, t
 "$BIN/cnstrain" eval --policy "$RUN" --bench "$BENCH" --episodes 4 --max-steps 300 --out "$DEMO/eval/tiny-P" --no-progress
 "$BIN/cnstrain" eval --policy pbvs-oracle --bench "$BENCH" --episodes 4 --max-steps 300 --out "$DEMO/eval/pbvs-oracle" --no-progress
 
-SHIPPED=policies/cpu-P-near-error-short-plane
+SHIPPED=policies/cpu-P-wide1-plane
 NEAR=manifests/benchmarks/sim-v1-near.json
-step "6/6 the shipped policy (with the Kalman smoothing and the ground-plane polish its card holds): cnstrain eval --policy $SHIPPED on 10 episodes of $NEAR, then the PBVS oracle"
-"$BIN/cnstrain" eval --policy "$SHIPPED" --bench "$NEAR" --episodes 10 --out "$DEMO/eval/shipped-near" --no-progress --label shipped
+step "6/6 the shipped policy (with the quarter-turn search, the polishes and the Kalman smoothing its card holds): cnstrain eval --policy $SHIPPED on 10 episodes of $NEAR, then the PBVS oracle"
+"$BIN/cnstrain" eval --policy "$SHIPPED" --bench "$NEAR" --episodes 10 --workers 2 --out "$DEMO/eval/shipped-near" --no-progress --label shipped
 "$BIN/cnstrain" eval --policy pbvs-oracle --bench "$NEAR" --episodes 10 --out "$DEMO/eval/pbvs-oracle-near" --no-progress
 "$BIN/python" - "$DEMO/eval/shipped-near" "$DEMO/eval/pbvs-oracle-near" <<'PY'
 import json, sys
