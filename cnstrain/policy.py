@@ -116,6 +116,8 @@ class NeuralPolicy:
             raise ValueError(f"search_every must be >= 1, got {search_every}")
         self.search_every = int(search_every)
         self._turns: torch.Tensor | None = None  # the quarter turn the next step starts from
+        self._start: torch.Tensor | None = None  # its alignment map (model.track_align)
+        self._plane: torch.Tensor | None = None  # its plane homography (model.track_plane)
         self._step = 0
         self.size = model.config.image_size
         self.patch = model.config.patch
@@ -150,7 +152,7 @@ class NeuralPolicy:
         turn it tracked (the desired image is resized again each step: it is cheap next to the
         network), so one policy object serves any sequence of episodes."""
         self.last = None
-        self._turns, self._step = None, 0
+        self._turns, self._start, self._plane, self._step = None, None, None, 0
 
     def _autocast(self):
         if self.amp:
@@ -218,16 +220,28 @@ class NeuralPolicy:
 
         search = self._turns is None or self._step % self.search_every == 0
         k = 0 if self._turns is None else int(self._turns[0])
+        start = None if search else self._start
+        plane = self._plane
         for attempt in range(2):
             turned = torch.rot90(des, k, dims=(-2, -1)) if k else des
             kwargs = {} if search else {"turns": torch.zeros(1, dtype=torch.long)}
+            if start is not None:
+                kwargs["start"] = start
+            if plane is not None:
+                kwargs["plane_start"] = plane
             with torch.inference_mode(), self._autocast():
                 out = self.model(cur, turned, **kwargs)
             extra = int(turn_of(out.align_map, out.grid, self.TURN_HYSTERESIS_DEG)[0])
             if extra == 0 or attempt == 1:
                 break
-            k, search = (k + extra) % 4, False
+            # the tracked maps are in the frame of the old turn: the new one starts afresh
+            k, search, start, plane = (k + extra) % 4, False, None, None
         self._turns = torch.tensor([(k + extra) % 4])
+        # what the next step starts from (model.track_align / track_plane), while the turn holds
+        held = extra == 0
+        self._start = self.model.next_alignment(out) if self.model.config.track_align and held else None
+        self._plane = (out.plane_map if self.model.config.track_plane and held and out.plane_map is not None
+                       and bool(torch.isfinite(out.plane_map).all()) else None)
         return out, k
 
     TURN_HYSTERESIS_DEG = 60.0

@@ -168,6 +168,20 @@ class ModelConfig:
     align_threshold: float = optional_key(1.0)
     """``align_passes``: RANSAC's inlier distance, in patches."""
 
+    track_align: bool = optional_key(False)
+    """With ``align_passes``, in a closed loop (cnstrain.policy.NeuralPolicy): start each step
+    from the previous step's alignment instead of matching the unaligned pair first: the
+    desired image is warped by the similarity fitted (RANSAC) to the previous step's final
+    coarse matches and matched once. One coarse matching a step instead of two; the
+    quarter-turn search still runs every ``search_every`` steps, and a step whose fit failed,
+    or whose tracked turn moved, starts afresh. Images, not weights: it changes no training."""
+
+    track_plane: bool = optional_key(False)
+    """With ``refine_plane``, in a closed loop: start each step's ECC alignment from the
+    previous step's plane homography, on the image alone (no pyramid), instead of from the
+    homography fitted to the matches over the pyramid; a step whose warm start aligns worse
+    than the plane polish's threshold takes the usual path."""
+
     match_certainty: bool = optional_key(False)
     """With ``refine``: a head on the refiner's last hidden layer (it sees both crops) giving
     the logit that the true landing point is within the refiner's reach (one patch of the
@@ -249,6 +263,12 @@ class ModelConfig:
             raise ValueError("ModelConfig.turn_head needs rotation_search = true and align_passes >= 1")
         if isinstance(self.align_threshold, bool) or not isinstance(self.align_threshold, (int, float)) or not self.align_threshold > 0:
             raise ValueError(f"ModelConfig.align_threshold must be a positive number of patches, got {self.align_threshold!r}")
+        if not isinstance(self.track_align, bool) or not isinstance(self.track_plane, bool):
+            raise ValueError(f"ModelConfig.track_align and track_plane must be true or false, got {self.track_align!r}, {self.track_plane!r}")
+        if self.track_align and not self.align_passes:
+            raise ValueError("ModelConfig.track_align needs align_passes >= 1 (it tracks the alignment)")
+        if self.track_plane and not self.refine_plane:
+            raise ValueError("ModelConfig.track_plane needs refine_plane = true (it tracks the plane polish)")
         if not isinstance(self.match_certainty, bool):
             raise ValueError(f"ModelConfig.match_certainty must be true or false, got {self.match_certainty!r}")
         if self.match_certainty and not self.refine:

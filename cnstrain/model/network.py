@@ -61,6 +61,10 @@ class ServoOutput(NamedTuple):
     align_map: torch.Tensor | None = None
     """[B, 3, 3] (``model.align_passes``) the map from the aligned image, in the current image's
     frame, to the desired image (patch units): what S and the refiner saw is desired(H p)."""
+    plane_map: torch.Tensor | None = None
+    """[B, 3, 3] (``model.refine_plane``) the ground plane's homography the polished matches came
+    from (OpenCV pixels of the network's images, desired = H current; NaN where the pair took
+    the fallback): a closed loop's next start with ``model.track_plane``."""
 
     @property
     def read_xy(self) -> torch.Tensor | None:
@@ -144,7 +148,8 @@ class CNSNet(nn.Module):
         return xy.T.reshape(1, 2, *grid)
 
     def forward(self, current: torch.Tensor, desired: torch.Tensor, match_xy: torch.Tensor | None = None,
-                teacher: float = 0.0, turns: torch.Tensor | None = None) -> ServoOutput:
+                teacher: float = 0.0, turns: torch.Tensor | None = None, start: torch.Tensor | None = None,
+                plane_start: torch.Tensor | None = None) -> ServoOutput:
         """current, desired: uint8 RGB [B, 3, H, W], H and W multiples of the patch;
         ``match_xy`` [B, N16, 2]: the ground-truth matches, read when
         ``config.matches_from == "truth"`` (then required) or ``teacher`` > 0.
@@ -160,7 +165,13 @@ class CNSNet(nn.Module):
         patch's predicted visibility (its match certainty with ``match_certainty``), both without gradient from the velocity loss (their own
         losses train them); teacher forcing then mixes every row with the truth (zero rows for
         unseen patches, as the truth controller learned them). ``scores`` is what the
-        controller read."""
+        controller read.
+
+        In a closed loop (cnstrain.policy.NeuralPolicy): ``start`` [B, 3, 3], an alignment map
+        (patch units, as ``align_map``) the desired image is warped by and matched once, instead
+        of the search and the alignment passes (``model.track_align``: the previous step's,
+        :meth:`next_alignment`); ``plane_start`` [B, 3, 3], where the plane polish's ECC starts
+        (``model.track_plane``: the previous step's ``plane_map``)."""
         if current.shape != desired.shape or current.dim() != 4 or current.shape[1] != 3:
             raise ValueError(f"expected two [B, 3, H, W] images of one shape, got {tuple(current.shape)} and {tuple(desired.shape)}")
         B, _, H, W = current.shape
@@ -169,7 +180,7 @@ class CNSNet(nn.Module):
             raise ValueError(f"image size {H} x {W} is not a multiple of the patch {p}")
         grid = (H // p, W // p)
         x = self.normalise(torch.cat([current, desired], dim=0))  # [2B, 3, H, W]
-        refined = vis_logit = cert_logit = polished = coarse_xy = H = turn_logits = None
+        refined = vis_logit = cert_logit = polished = coarse_xy = H = turn_logits = plane_map = None
         ctrl_xy = ctrl_w = None  # the matches the "error" head reads: [B, N, 2] patch units, [B, N]
 
         if self.config.matches_from == "truth":
@@ -183,7 +194,7 @@ class CNSNet(nn.Module):
             des_seen = x[B:]  # the desired image S is over
             if self.config.align_passes:
                 # (1-3) on the desired image aligned to the current one (wide viewpoint changes).
-                S, confidence, log_S, f_cur, H, des_seen, turn_logits = self._align(x, grid, turns)
+                S, confidence, log_S, f_cur, H, des_seen, turn_logits = self._align(x, grid, turns, start)
                 coarse_xy = map_points(H, argmax_centres(S, grid))
             else:
                 # (1) coarse features, both images in one batch.
@@ -210,7 +221,9 @@ class CNSNet(nn.Module):
                     ctrl_w = torch.where(lost, torch.zeros_like(ctrl_w), ctrl_w)
                 ctrl_xy = refined.detach()
                 if self.config.refine_plane:
-                    polished = ctrl_xy = plane_polish(current, desired, ctrl_xy, grid, ctrl_w, confidence)[0]
+                    polished, _, plane_map = plane_polish(current, desired, ctrl_xy, grid, ctrl_w, confidence,
+                                                          starts=plane_start, return_maps=True)
+                    ctrl_xy = polished
                 elif self.config.refine_lk:
                     polished = ctrl_xy = lucas_kanade_polish(current, desired, ctrl_xy, grid, ctrl_w)
                 S_ctrl = true_score_matrix(ctrl_xy, grid)[0] * ctrl_w.unsqueeze(-1)
@@ -232,7 +245,7 @@ class CNSNet(nn.Module):
                 ctrl_xy, ctrl_w = local_expectation(S, grid), confidence
         log_norm, direction = self._control(x, grid, S, ctrl_xy, ctrl_w)
         return ServoOutput(log_norm, direction, S, confidence, grid, log_S, refined, vis_logit, cert_logit, polished,
-                           coarse_xy, turn_logits, H)
+                           coarse_xy, turn_logits, H, plane_map)
 
     def _control(self, x, grid, S, ctrl_xy, ctrl_w):
         """Steps (4)-(6) on normalised images x [2B, 3, H, W] (current then desired) and the score
@@ -293,7 +306,28 @@ class CNSNet(nn.Module):
         S, c, log_S = score_matrix(g_cur, g_des, self.config.temperature, return_log=True)
         return S, c, log_S, g_cur
 
-    def _align(self, x, grid, turns=None):
+    def _fits(self, S, H, grid, kind):
+        """Per pair the RANSAC fit of ``kind`` to the coarse matches of S [M, N, N] (their 3 x 3
+        expectations) mapped into the desired image by ``H`` [M, 3, 3]: a list of [3, 3] numpy
+        maps, None where no fit exists."""
+        src = patch_positions(*grid).double().numpy()
+        dst = map_points(H, local_expectation(S, grid)).double().cpu().numpy()  # [M, N, 2] desired
+        return [robust_map(src, dst[b], kind, self.config.align_threshold)[0] for b in range(len(dst))]
+
+    @torch.no_grad()
+    def next_alignment(self, out: ServoOutput) -> torch.Tensor | None:
+        """``model.track_align``: the start of the next step of a closed loop, the similarity
+        fitted to this output's final coarse matches in the desired image (the first alignment
+        pass's fit, one step later) [B, 3, 3]; None unless every pair has one."""
+        if out.align_map is None:
+            return None
+        fits = self._fits(out.scores if out.log_scores is None else out.log_scores.exp(), out.align_map, out.grid,
+                          "similarity")
+        if any(f is None for f in fits):
+            return None
+        return torch.from_numpy(np.stack(fits)).float()
+
+    def _align(self, x, grid, turns=None, start=None):
         """``model.align_passes``: steps (1)-(3) on the desired image aligned to the current one
         (cnstrain.model.align), ``x`` [2B, 3, H, W] the normalised current then desired images.
 
@@ -310,6 +344,12 @@ class CNSNet(nn.Module):
         B, dev = x.shape[0] // 2, x.device
         des = x[B:]
         turn_logits = None
+        if start is not None:  # a closed loop's tracked alignment: one matching, on the warped image
+            H = start.to(dev, torch.float64)
+            with torch.no_grad():
+                seen = warp_to_current(des, H, grid)
+            S, confidence, log_S, f_cur = self._coarse(x[:B], seen, grid, current_is_image=True)
+            return S, confidence, log_S, f_cur, H.to(torch.float32), seen, turn_logits
         done = 0  # alignment passes already made
         search = self.config.rotation_search and (turns is None or (self.config.turn_head and self.training))
         with torch.no_grad():  # only the last matching learns
@@ -363,11 +403,9 @@ class CNSNet(nn.Module):
         confidence, log S, current features), mapped into the desired images ``des`` [M, 3, H,
         W] by ``H`` [M, 3, 3]; where a fit exists, warp ``des`` by it (``seen``) and, with
         ``match``, match again. -> (parts, H, seen), unchanged where the fit failed."""
-        src = patch_positions(*grid).double().numpy()
         S = parts[0]
-        dst = map_points(H, local_expectation(S, grid)).double().cpu().numpy()  # [M, N, 2] desired
-        fits = [robust_map(src, dst[b], kind, self.config.align_threshold)[0] for b in range(len(dst))]
-        ok = [b for b in range(len(dst)) if fits[b] is not None]
+        fits = self._fits(S, H, grid, kind)
+        ok = [b for b in range(len(fits)) if fits[b] is not None]
         if not ok:
             return parts, H, seen
         idx = torch.tensor(ok, device=S.device)

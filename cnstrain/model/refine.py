@@ -300,7 +300,7 @@ def ecc_homography(current, desired, H0, levels: int = PLANE_LEVELS, iterations:
 @torch.no_grad()
 def plane_polish(current: torch.Tensor, desired: torch.Tensor, xy: torch.Tensor, grid: tuple[int, int],
                  weights: torch.Tensor | None = None, confidence: torch.Tensor | None = None,
-                 reach: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+                 reach: float = 1.0, starts: torch.Tensor | None = None, return_maps: bool = False):
     """The matches ``xy`` [B, N, 2] (desired patch units) replaced by the ground plane's motion
     plus tracked parallax: per pair a homography is fitted to the matches (:func:`fit_homography`,
     weighted by ``weights`` times the dual-softmax ``confidence`` squared, so that the distinctive
@@ -311,8 +311,12 @@ def plane_polish(current: torch.Tensor, desired: torch.Tensor, xy: torch.Tensor,
     patches), then mapped by the homography. Where the images align worse than PLANE_MIN_CC, or
     no fit exists, the pair gets :func:`lucas_kanade_polish` instead, and so does a patch whose
     match on the plane lands more than PLANE_MARGIN patches outside the desired image. ``current``, ``desired``: RGB
-    [B, 3, H, W], 0-255. No gradient. -> (matches [B, N, 2] on ``xy``'s device, the alignment's
-    coefficient [B], -1 where it failed)."""
+    [B, 3, H, W], 0-255. ``starts`` [B, 3, 3] (``model.track_plane``): per pair a homography
+    (OpenCV pixels, desired = H current; NaN: none) ECC starts from on the image alone, the
+    previous step's in a closed loop; where it aligns to PLANE_MIN_CC or better it replaces the
+    fit and the pyramid. No gradient. -> (matches [B, N, 2] on ``xy``'s device, the alignment's
+    coefficient [B], -1 where it failed), and with ``return_maps`` the homographies [B, 3, 3]
+    the plane's matches came from (NaN where the pair took the fallback)."""
     import cv2
     import numpy as np
 
@@ -330,18 +334,27 @@ def plane_polish(current: torch.Tensor, desired: torch.Tensor, xy: torch.Tensor,
     on_plane = np.zeros((B, N), bool)  # where the plane's match is taken
     lower = -0.5 - PLANE_MARGIN * scale  # OpenCV pixels: the image widened by PLANE_MARGIN patches
     upper = np.array([W, H_img]) - 0.5 + PLANE_MARGIN * scale
+    maps = np.full((B, 3, 3), np.nan)
+    starts = None if starts is None else starts.detach().double().cpu().numpy()
     for b in range(B):
-        H0 = fit_homography(p, q[b], w[b])
-        if H0 is None:
-            continue
         cur, des = _gray(current[b]), _gray(desired[b])
-        H, coefficient[b] = ecc_homography(cur, des, H0)
-        if coefficient[b] < PLANE_MIN_CC:  # the coarse levels can lose a fine texture: the image alone
-            H1, cc1 = ecc_homography(cur, des, H0, levels=0)
-            if cc1 > coefficient[b]:
-                H, coefficient[b] = H1, cc1
-        if coefficient[b] < PLANE_MIN_CC:
-            continue
+        H = None
+        if starts is not None and np.isfinite(starts[b]).all():
+            Hs, cc = ecc_homography(cur, des, starts[b], levels=0)
+            if cc >= PLANE_MIN_CC:
+                H, coefficient[b] = Hs, cc
+        if H is None:
+            H0 = fit_homography(p, q[b], w[b])
+            if H0 is None:
+                continue
+            H, coefficient[b] = ecc_homography(cur, des, H0)
+            if coefficient[b] < PLANE_MIN_CC:  # the coarse levels can lose a fine texture: the image alone
+                H1, cc1 = ecc_homography(cur, des, H0, levels=0)
+                if cc1 > coefficient[b]:
+                    H, coefficient[b] = H1, cc1
+            if coefficient[b] < PLANE_MIN_CC:
+                continue
+        maps[b] = H
         aligned = cv2.warpPerspective(des, H, (W, H_img), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                       borderMode=cv2.BORDER_REPLICATE)
         tracked, found = _track(cur, aligned, p.astype(np.float32), p.astype(np.float32))
@@ -356,7 +369,8 @@ def plane_polish(current: torch.Tensor, desired: torch.Tensor, xy: torch.Tensor,
         lk = lucas_kanade_polish(current[pairs], desired[pairs], xy[pairs.to(xy.device)], grid,
                                  None if weights is None else weights[pairs.to(weights.device)], reach)
         result[pairs.to(xy.device)] = torch.where(rest[pairs].unsqueeze(-1).to(xy.device), lk, result[pairs.to(xy.device)])
-    return result, torch.from_numpy(coefficient).to(xy.device, torch.float32)
+    cc = torch.from_numpy(coefficient).to(xy.device, torch.float32)
+    return (result, cc, torch.from_numpy(maps)) if return_maps else (result, cc)
 
 
 def argmax_centres(S: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:

@@ -286,6 +286,68 @@ def test_the_policy_takes_quarter_turns_of_the_desired_view_out_exactly():
 
 
 @pytest.mark.usefixtures("shared_cache")
+def test_a_tracking_policy_matches_once_a_step_and_keeps_its_maps_in_the_turned_frame():
+    """model.track_align / track_plane: after the first step (the quarter-turn search) every step
+    runs one coarse matching, from the similarity fitted to the previous step's matches, and the
+    plane polish starts from the previous homography; the maps live in the frame of the tracked
+    turn, so over several steps the policy stays exactly equivariant to a quarter-turn roll of
+    the desired camera, and reset() forgets them."""
+    from pathlib import Path
+
+    from scipy.spatial.transform import Rotation
+
+    from cnsdata.control.policy import Observation
+    from cnsdata.geometry import Intrinsics, inverse_pbvs, look_at, make_pose, pbvs_velocity
+    from cnsdata.sim.render import Renderer
+    from cnsdata.sim.scene import SceneConfig, assemble_scene
+    from cnstrain.export import with_model_settings
+    from cnstrain.model import load_model
+    from cnstrain.policy import NeuralPolicy
+
+    weights = Path(__file__).resolve().parents[2] / "policies" / "cpu-P-wide1-plane" / "model.safetensors"
+    settings = ["refine_lk=true", "refine_plane=true", "turn_select=aligned"]
+    spec = assemble_scene(np.random.default_rng(21), "pybullet_data", SceneConfig(min_objects=3), 1.0, "train", "r")
+    K = Intrinsics.canonical(128)
+    T_des = look_at(np.array([0.05, -0.1, 0.8]), np.zeros(3))
+    T_cur = look_at(np.array([-0.15, 0.1, 0.78]), np.zeros(3)) @ make_pose(
+        Rotation.from_euler("z", 100.0, degrees=True).as_matrix(), np.zeros(3))
+    with Renderer(128, 128) as r:
+        r.load_scene(spec)
+        des, cur = r.render(T_des, K).rgb.copy(), r.render(T_cur, K).rgb.copy()
+    roll = make_pose(Rotation.from_euler("z", 90.0, degrees=True).as_matrix(), np.zeros(3))
+
+    def run(extra, j, steps=4):
+        model = with_model_settings(load_model(weights), settings + extra, weights)
+        calls = []
+        forward = model.matcher.forward
+        model.matcher.forward = lambda *a, **k: calls.append(1) or forward(*a, **k)
+        policy = NeuralPolicy(model, hybrid=False)
+        obs = Observation(cur, np.ascontiguousarray(np.rot90(des, j)), K, 0.8, T_cur, T_des)
+        policy.reset(obs)
+        per_step, vs = [], []
+        for _ in range(steps):
+            n = len(calls)
+            vs.append(policy.act(obs))
+            per_step.append(len(calls) - n)
+        return vs, per_step, policy
+
+    tracked = ["track_align=true", "track_plane=true"]
+    v0, calls0, p0 = run(tracked, 0)
+    v1, calls1, _ = run(tracked, 1)
+    _, plain_calls, _ = run([], 0)
+    assert calls0[1:] == [1, 1, 1] and plain_calls[1:] == [2, 2, 2]
+    assert p0._start is not None and p0._plane is not None
+    for a, b in zip(v0, v1):
+        np.testing.assert_allclose(b, pbvs_velocity(np.linalg.inv(roll) @ inverse_pbvs(a)), atol=1e-6)
+    p0.reset(None)
+    assert p0._start is None and p0._plane is None and p0._turns is None
+    with pytest.raises(ValueError, match="track_align needs align_passes"):
+        small(track_align=True)
+    with pytest.raises(ValueError, match="track_plane needs refine_plane"):
+        small(track_plane=True)
+
+
+@pytest.mark.usefixtures("shared_cache")
 def test_a_batch_with_its_desired_cameras_rolled_is_the_rendered_rolled_pair():
     """turn_desired against the renderer and the ground-truth matches of the rolled desired
     camera: the turned image is the rolled camera's render, the label the PBVS towards it, the

@@ -393,6 +393,49 @@ def test_plane_polish_recovers_a_plane_homography_from_matches_a_period_off():
     assert ((start - truth).norm(dim=-1) * 16)[0, off & inside].min() > 14.0
 
 
+def test_plane_polish_from_a_warm_start_lands_on_the_plane_and_a_bad_start_changes_nothing():
+    """model.track_plane: ECC started from a homography near the true one (the previous step's,
+    a few pixels off) on the image alone brings every patch within a fraction of a pixel of its
+    closed-form landing point with matches far worse than a period off, and returns the plane's
+    homography; a start that does not align (a wrong one) leaves the result exactly that of no
+    start. A pair that takes the similarity fallback returns no homography (NaN)."""
+    import cv2
+    import numpy as np
+
+    from cnstrain.model.refine import PLANE_MIN_CC, apply_homography, plane_polish
+    from cnstrain.model.rope import patch_positions
+
+    cur = textured(seed=4)
+    H = a_perspective_homography()
+    des = cv2.warpPerspective(cur, H, (128, 128), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    grid = (8, 8)
+    p = patch_positions(*grid).double().numpy() * 16 - 0.5
+    truth = torch.from_numpy((apply_homography(H, p) + 0.5) / 16).float()[None]
+    inside = ((truth > 0.6) & (truth < 7.4)).all(dim=-1)[0]
+    to_t = lambda im: torch.from_numpy(im).permute(2, 0, 1)[None]  # noqa: E731
+    nudge = np.array([[1.0, 0.01, 3.0], [-0.01, 1.0, -2.0], [0.0, 0.0, 1.0]])  # 2-4 px off
+    warm = torch.from_numpy(nudge @ H)[None]
+    rng = np.random.default_rng(5)
+    bad_matches = truth + torch.from_numpy(rng.uniform(-1.5, 1.5, truth.shape)).float()  # +-24 px
+    got, cc, maps = plane_polish(to_t(cur), to_t(des), bad_matches, grid, starts=warm, return_maps=True)
+    assert float(cc[0]) > max(PLANE_MIN_CC, 0.9)
+    err = ((got - truth).norm(dim=-1) * 16)[0]
+    assert err[inside].median() < 0.3 and err[inside].max() < 1.0, err
+    corners = np.array([[0.0, 0.0], [127.0, 0.0], [0.0, 127.0], [127.0, 127.0]])
+    assert np.abs(apply_homography(maps[0].numpy(), corners) - apply_homography(H, corners)).max() < 0.5
+    # a start that does not align: exactly the cold result
+    start = truth + torch.from_numpy(rng.uniform(-4, 4, truth.shape) / 16).float()
+    wrong = torch.from_numpy(np.array([[0.0, -1.0, 127.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]))[None]  # a quarter turn
+    cold = plane_polish(to_t(cur), to_t(des), start, grid, return_maps=True)
+    hot = plane_polish(to_t(cur), to_t(des), start, grid, starts=wrong, return_maps=True)
+    for a, b in zip(cold, hot):
+        assert torch.equal(torch.nan_to_num(a, nan=-7.0), torch.nan_to_num(b, nan=-7.0))
+    # unrelated images: the fallback, and no homography
+    other = textured(seed=9)
+    _, cc2, maps2 = plane_polish(to_t(cur), to_t(other), start, grid, return_maps=True)
+    assert float(cc2[0]) < PLANE_MIN_CC and torch.isnan(maps2).all()
+
+
 def test_plane_polish_falls_back_to_the_similarity_polish_where_the_images_do_not_align():
     """Two unrelated images do not align (coefficient below PLANE_MIN_CC): the pair gets exactly
     lucas_kanade_polish's matches, while an aligning pair in the same batch does not."""
