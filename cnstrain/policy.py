@@ -100,7 +100,10 @@ class NeuralPolicy:
     turns the desired image by the quarter turn it tracks before the network sees it and puts the
     turn back into the velocity exactly (:meth:`_aligned_step`); how often (in steps) the model
     searches the four turns again; in between it starts from the tracked one, one coarse pass
-    instead of four (1: search every step).
+    instead of four (1: search every step). With ``model.track_align`` / ``model.track_plane`` a
+    step also starts from the previous step's alignment (one coarse matching instead of two) and
+    plane homography (ECC warm-started); the search steps and a step whose turn moved start
+    afresh (docs/model.md).
     """
 
     def __init__(self, model: CNSNet, hybrid: bool = True, focal_aware: bool = True,
