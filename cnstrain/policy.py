@@ -219,7 +219,7 @@ class NeuralPolicy:
         first, the model searches the turns itself; where the alignment it ends with is turned
         by a quarter turn or more, k moves by that and the step is run again on the newly
         turned image. -> (the network's output on the turned pair, k)."""
-        from .model.align import turn_of
+        from .model.align import corner_shift, turn_of
 
         search = self._turns is None or self._step % self.search_every == 0
         k = 0 if self._turns is None else int(self._turns[0])
@@ -242,7 +242,9 @@ class NeuralPolicy:
         self._turns = torch.tensor([(k + extra) % 4])
         # what the next step starts from (model.track_align / track_plane), while the turn holds
         held = extra == 0
-        self._start = self.model.next_alignment(out) if self.model.config.track_align and held else None
+        c = self.model.config
+        near = c.track_within == 0 or float(corner_shift(out.align_map, out.grid)[0]) <= c.track_within
+        self._start = self.model.next_alignment(out) if c.track_align and held and near else None
         self._plane = (out.plane_map if self.model.config.track_plane and held and out.plane_map is not None
                        and bool(torch.isfinite(out.plane_map).all()) else None)
         return out, k

@@ -88,6 +88,15 @@ def robust_map(src: np.ndarray, dst: np.ndarray, kind: str, threshold: float) ->
     return H.astype(np.float64), int(inliers.sum())
 
 
+def corner_shift(H: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+    """[B] how far maps ``H`` [B, 3, 3] move the image's corners, at most (patch units; inf
+    where a corner goes to infinity): 0 for the identity."""
+    corners = torch.tensor([[0.0, 0.0], [grid[1], 0.0], [0.0, grid[0]], [grid[1], grid[0]]])
+    moved = map_points(H, corners.expand(len(H), -1, -1))
+    shift = (moved - corners).abs().amax(dim=(1, 2))
+    return torch.nan_to_num(shift, nan=float("inf"))
+
+
 def rotation_of(H: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
     """[B] the in-plane rotation (radians, (-pi, pi]) of maps ``H`` [B, 3, 3] at the image
     centre: the rotation part of their Jacobian there (the angle of :func:`turn_map` of k is

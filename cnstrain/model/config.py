@@ -176,6 +176,12 @@ class ModelConfig:
     quarter-turn search still runs every ``search_every`` steps, and a step whose fit failed,
     or whose tracked turn moved, starts afresh. Images, not weights: it changes no training."""
 
+    track_within: float = optional_key(0.0)
+    """With ``track_align``: track only while the pair is near, the step's alignment moving no
+    corner of the image by more than this many patches from the tracked quarter turn; a farther
+    pair starts each step afresh from its own first matching, so an alignment that is wrong
+    early in a wide episode is not carried on (0: always track)."""
+
     track_plane: bool = optional_key(False)
     """With ``refine_plane``, in a closed loop: start each step's ECC alignment from the
     previous step's plane homography, on the image alone (no pyramid), instead of from the
@@ -267,6 +273,8 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.track_align and track_plane must be true or false, got {self.track_align!r}, {self.track_plane!r}")
         if self.track_align and not self.align_passes:
             raise ValueError("ModelConfig.track_align needs align_passes >= 1 (it tracks the alignment)")
+        if isinstance(self.track_within, bool) or not isinstance(self.track_within, (int, float)) or not self.track_within >= 0:
+            raise ValueError(f"ModelConfig.track_within must be a number of patches >= 0, got {self.track_within!r}")
         if self.track_plane and not self.refine_plane:
             raise ValueError("ModelConfig.track_plane needs refine_plane = true (it tracks the plane polish)")
         if not isinstance(self.match_certainty, bool):

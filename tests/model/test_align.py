@@ -336,6 +336,9 @@ def test_a_tracking_policy_matches_once_a_step_and_keeps_its_maps_in_the_turned_
     v1, calls1, _ = run(tracked, 1)
     _, plain_calls, _ = run([], 0)
     assert calls0[1:] == [1, 1, 1] and plain_calls[1:] == [2, 2, 2]
+    # track_within: a pair whose alignment moves the image more than that starts afresh each step
+    _, far_calls, _ = run(tracked + ["track_within=0.001"], 0)
+    assert far_calls[1:] == [2, 2, 2]
     assert p0._start is not None and p0._plane is not None
     for a, b in zip(v0, v1):
         np.testing.assert_allclose(b, pbvs_velocity(np.linalg.inv(roll) @ inverse_pbvs(a)), atol=1e-6)
@@ -345,6 +348,20 @@ def test_a_tracking_policy_matches_once_a_step_and_keeps_its_maps_in_the_turned_
         small(track_align=True)
     with pytest.raises(ValueError, match="track_plane needs refine_plane"):
         small(track_plane=True)
+    with pytest.raises(ValueError, match="track_within"):
+        small(track_within=-1.0)
+
+
+def test_corner_shift_is_the_largest_corner_displacement():
+    from cnstrain.model.align import corner_shift
+
+    shift = torch.eye(3, dtype=torch.float64).repeat(3, 1, 1)
+    shift[1, :2, 2] = torch.tensor([0.3, -0.7])  # a translation: every corner moves by it
+    shift[2] = turn_map(1, (4, 4))  # a quarter turn about the centre: corners move by the side
+    got = corner_shift(shift, (4, 4))
+    assert torch.allclose(got, torch.tensor([0.0, 0.7, 4.0]), atol=1e-6)
+    at_infinity = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]])  # corner (0, 0) to infinity
+    assert torch.isinf(corner_shift(at_infinity, (4, 4))).all()
 
 
 @pytest.mark.usefixtures("shared_cache")
