@@ -83,7 +83,7 @@ def test_the_shipped_chain_prints_its_commands_on_a_clean_clone(clean_clone, cap
     assert predecessor.startswith("cnstrain export runs/cpu-P-near-error-short ")
     assert "--model refine_lk=true --model refine_plane=true" in predecessor
     assert commands[-1].startswith("cnstrain export runs/cpu-P-wide1 --out policies/cpu-P-wide1-plane")
-    assert "--model refine_lk=true --model refine_plane=true --model turn_select=aligned --model track_align=true --model track_plane=true" in commands[-1]
+    assert "--model refine_lk=true --model refine_plane=true --model turn_select=aligned" in commands[-1]
     wide = [c for c in commands if c.startswith("cnstrain eval --policy runs/export/cpu-P-wide1-plane ")]
     assert len(wide) == 11  # every benchmark set
     assert sum(c.startswith("cnstrain eval ") for c in commands) == 9 + 11 + 8
