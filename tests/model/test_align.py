@@ -243,6 +243,26 @@ def test_the_turn_head_scores_the_four_turns_and_learns_while_given_turns_are_fo
         small(turn_select="inliers")
 
 
+def rendered_turned_pair(cur_at):
+    """A rendered pair (128 px, canonical K): the desired camera above the scene, the current
+    one at ``cur_at`` looking at the origin and rolled by 100 deg -> (cur, des, K, T_cur, T_des)."""
+    from scipy.spatial.transform import Rotation
+
+    from cnsdata.geometry import Intrinsics, look_at, make_pose
+    from cnsdata.sim.render import Renderer
+    from cnsdata.sim.scene import SceneConfig, assemble_scene
+
+    spec = assemble_scene(np.random.default_rng(21), "pybullet_data", SceneConfig(min_objects=3), 1.0, "train", "r")
+    K = Intrinsics.canonical(128)
+    T_des = look_at(np.array([0.05, -0.1, 0.8]), np.zeros(3))
+    T_cur = look_at(np.asarray(cur_at, float), np.zeros(3)) @ make_pose(
+        Rotation.from_euler("z", 100.0, degrees=True).as_matrix(), np.zeros(3))
+    with Renderer(128, 128) as r:
+        r.load_scene(spec)
+        des, cur = r.render(T_des, K).rgb.copy(), r.render(T_cur, K).rgb.copy()
+    return cur, des, K, T_cur, T_des
+
+
 @pytest.mark.usefixtures("shared_cache")
 def test_the_policy_takes_quarter_turns_of_the_desired_view_out_exactly():
     """A desired camera rolled by a quarter turn sees its image turned (rot90); the aligning
@@ -254,9 +274,7 @@ def test_the_policy_takes_quarter_turns_of_the_desired_view_out_exactly():
     from scipy.spatial.transform import Rotation
 
     from cnsdata.control.policy import Observation
-    from cnsdata.geometry import Intrinsics, inverse_pbvs, look_at, make_pose, pbvs_velocity
-    from cnsdata.sim.render import Renderer
-    from cnsdata.sim.scene import SceneConfig, assemble_scene
+    from cnsdata.geometry import inverse_pbvs, make_pose, pbvs_velocity
     from cnstrain.export import with_model_settings
     from cnstrain.model import load_model
     from cnstrain.policy import NeuralPolicy
@@ -264,14 +282,7 @@ def test_the_policy_takes_quarter_turns_of_the_desired_view_out_exactly():
     weights = Path(__file__).resolve().parents[2] / "policies" / "cpu-P-near-error-short-plane" / "model.safetensors"
     model = with_model_settings(load_model(weights), ["rotation_search=true", "turn_margin=0.0", "align_passes=1",
                                                       "refine_plane=false"], weights)
-    spec = assemble_scene(np.random.default_rng(21), "pybullet_data", SceneConfig(min_objects=3), 1.0, "train", "r")
-    K = Intrinsics.canonical(128)
-    T_des = look_at(np.array([0.05, -0.1, 0.8]), np.zeros(3))
-    T_cur = look_at(np.array([-0.2, 0.15, 0.75]), np.zeros(3)) @ make_pose(
-        Rotation.from_euler("z", 100.0, degrees=True).as_matrix(), np.zeros(3))
-    with Renderer(128, 128) as r:
-        r.load_scene(spec)
-        des, cur = r.render(T_des, K).rgb.copy(), r.render(T_cur, K).rgb.copy()
+    cur, des, K, T_cur, T_des = rendered_turned_pair([-0.2, 0.15, 0.75])
     velocities, turns = [], []
     for j in range(2):
         policy = NeuralPolicy(model, hybrid=False)
@@ -297,23 +308,14 @@ def test_a_tracking_policy_matches_once_a_step_and_keeps_its_maps_in_the_turned_
     from scipy.spatial.transform import Rotation
 
     from cnsdata.control.policy import Observation
-    from cnsdata.geometry import Intrinsics, inverse_pbvs, look_at, make_pose, pbvs_velocity
-    from cnsdata.sim.render import Renderer
-    from cnsdata.sim.scene import SceneConfig, assemble_scene
+    from cnsdata.geometry import inverse_pbvs, make_pose, pbvs_velocity
     from cnstrain.export import with_model_settings
     from cnstrain.model import load_model
     from cnstrain.policy import NeuralPolicy
 
     weights = Path(__file__).resolve().parents[2] / "policies" / "cpu-P-wide1-plane" / "model.safetensors"
     settings = ["refine_lk=true", "refine_plane=true", "turn_select=aligned"]
-    spec = assemble_scene(np.random.default_rng(21), "pybullet_data", SceneConfig(min_objects=3), 1.0, "train", "r")
-    K = Intrinsics.canonical(128)
-    T_des = look_at(np.array([0.05, -0.1, 0.8]), np.zeros(3))
-    T_cur = look_at(np.array([-0.15, 0.1, 0.78]), np.zeros(3)) @ make_pose(
-        Rotation.from_euler("z", 100.0, degrees=True).as_matrix(), np.zeros(3))
-    with Renderer(128, 128) as r:
-        r.load_scene(spec)
-        des, cur = r.render(T_des, K).rgb.copy(), r.render(T_cur, K).rgb.copy()
+    cur, des, K, T_cur, T_des = rendered_turned_pair([-0.15, 0.1, 0.78])
     roll = make_pose(Rotation.from_euler("z", 90.0, degrees=True).as_matrix(), np.zeros(3))
 
     def run(extra, j, steps=4):

@@ -360,25 +360,34 @@ def test_fit_homography_recovers_a_known_homography_despite_outliers():
     assert fit_homography(src, dst, (np.arange(64) < 3).astype(float)) is None
 
 
+def plane_pair():
+    """A textured current image and the desired one it becomes under a known perspective
+    homography H (desired(H x) = current(x)): (cur, des, H, the true landing points [1, 64, 2]
+    of the 8 x 8 patch centres in desired patch units)."""
+    import cv2
+
+    from cnstrain.model.refine import apply_homography
+    from cnstrain.model.rope import patch_positions
+
+    cur = textured(seed=4)
+    H = a_perspective_homography()
+    des = cv2.warpPerspective(cur, H, (128, 128), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    p = patch_positions(8, 8).double().numpy() * 16 - 0.5
+    return cur, des, H, torch.from_numpy((apply_homography(H, p) + 0.5) / 16).float()[None]
+
+
 def test_plane_polish_recovers_a_plane_homography_from_matches_a_period_off():
     """The desired image is the current one under a known perspective homography (a textured
     plane seen from a second pose), so every patch centre's landing point is known in closed
     form. Matches started 5 px off, and a quarter of them 20 px off with low confidence (a
     repetitive texture's wrong period), are all brought within a fraction of a pixel, and the
     alignment's coefficient says the pair aligned."""
-    import cv2
     import numpy as np
 
-    from cnstrain.model.refine import PLANE_MIN_CC, apply_homography, plane_polish
-    from cnstrain.model.rope import patch_positions
+    from cnstrain.model.refine import PLANE_MIN_CC, plane_polish
 
-    cur = textured(seed=4)
-    H = a_perspective_homography()
-    # desired(H x) = current(x): the desired image is the current one pushed forward by H
-    des = cv2.warpPerspective(cur, H, (128, 128), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    cur, des, H, truth = plane_pair()
     grid = (8, 8)
-    p = patch_positions(*grid).double().numpy() * 16 - 0.5
-    truth = torch.from_numpy((apply_homography(H, p) + 0.5) / 16).float()[None]
     rng = np.random.default_rng(2)
     start = truth + torch.from_numpy(rng.uniform(-5, 5, truth.shape) / 16).float()
     off = torch.from_numpy(rng.random(64) < 0.25)
@@ -399,18 +408,12 @@ def test_plane_polish_from_a_warm_start_lands_on_the_plane_and_a_bad_start_chang
     closed-form landing point with matches far worse than a period off, and returns the plane's
     homography; a start that does not align (a wrong one) leaves the result exactly that of no
     start. A pair that takes the similarity fallback returns no homography (NaN)."""
-    import cv2
     import numpy as np
 
     from cnstrain.model.refine import PLANE_MIN_CC, apply_homography, plane_polish
-    from cnstrain.model.rope import patch_positions
 
-    cur = textured(seed=4)
-    H = a_perspective_homography()
-    des = cv2.warpPerspective(cur, H, (128, 128), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    cur, des, H, truth = plane_pair()
     grid = (8, 8)
-    p = patch_positions(*grid).double().numpy() * 16 - 0.5
-    truth = torch.from_numpy((apply_homography(H, p) + 0.5) / 16).float()[None]
     inside = ((truth > 0.6) & (truth < 7.4)).all(dim=-1)[0]
     to_t = lambda im: torch.from_numpy(im).permute(2, 0, 1)[None]  # noqa: E731
     nudge = np.array([[1.0, 0.01, 3.0], [-0.01, 1.0, -2.0], [0.0, 0.0, 1.0]])  # 2-4 px off
