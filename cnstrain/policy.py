@@ -241,12 +241,13 @@ class NeuralPolicy:
             k, search, start, plane = (k + extra) % 4, False, None, None
         self._turns = torch.tensor([(k + extra) % 4])
         # what the next step starts from (model.track_align / track_plane), while the turn holds
-        held = extra == 0
-        c = self.model.config
-        near = c.track_within == 0 or float(corner_shift(out.align_map, out.grid)[0]) <= c.track_within
-        self._start = self.model.next_alignment(out) if c.track_align and held and near else None
-        self._plane = (out.plane_map if self.model.config.track_plane and held and out.plane_map is not None
-                       and bool(torch.isfinite(out.plane_map).all()) else None)
+        held, c = extra == 0, self.model.config
+        self._start = self._plane = None
+        if held and c.track_align and (c.track_within == 0 or
+                                       float(corner_shift(out.align_map, out.grid)[0]) <= c.track_within):
+            self._start = self.model.next_alignment(out)
+        if held and c.track_plane and out.plane_map is not None and bool(torch.isfinite(out.plane_map).all()):
+            self._plane = out.plane_map
         return out, k
 
     TURN_HYSTERESIS_DEG = 60.0

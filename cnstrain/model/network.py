@@ -319,10 +319,9 @@ class CNSNet(nn.Module):
         """``model.track_align``: the start of the next step of a closed loop, the similarity
         fitted to this output's final coarse matches in the desired image (the first alignment
         pass's fit, one step later) [B, 3, 3]; None unless every pair has one."""
-        if out.align_map is None:
+        if out.align_map is None or out.log_scores is None:
             return None
-        fits = self._fits(out.scores if out.log_scores is None else out.log_scores.exp(), out.align_map, out.grid,
-                          "similarity")
+        fits = self._fits(out.log_scores.exp(), out.align_map, out.grid, "similarity")
         if any(f is None for f in fits):
             return None
         return torch.from_numpy(np.stack(fits)).float()
