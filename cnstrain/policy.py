@@ -121,6 +121,7 @@ class NeuralPolicy:
         self._turns: torch.Tensor | None = None  # the quarter turn the next step starts from
         self._start: torch.Tensor | None = None  # its alignment map (model.track_align)
         self._plane: torch.Tensor | None = None  # its plane homography (model.track_plane)
+        self._goal: tuple[torch.Tensor, object] | None = None  # (desired image, its DesiredFeatures)
         self._step = 0
         self.size = model.config.image_size
         self.patch = model.config.patch
@@ -155,7 +156,7 @@ class NeuralPolicy:
         turn it tracked (the desired image is resized again each step: it is cheap next to the
         network), so one policy object serves any sequence of episodes."""
         self.last = None
-        self._turns, self._start, self._plane, self._step = None, None, None, 0
+        self._turns, self._start, self._plane, self._goal, self._step = None, None, None, None, 0
 
     def _autocast(self):
         if self.amp:
@@ -181,7 +182,7 @@ class NeuralPolicy:
             out, k = self._aligned_step(cur, des)
         else:
             with torch.inference_mode(), self._autocast():
-                out = self.model(cur, des, match_xy)
+                out = self.model(cur, des, match_xy, desired_feats=self._desired_features(des))
             k = 0
         self._step += 1
         v_norm = out.velocity()[0].double().cpu().numpy()
@@ -210,6 +211,15 @@ class NeuralPolicy:
         self.last = StepInfo(v_norm, v_real, xg_c, xg_d, hybrid, v)
         return v
 
+    def _desired_features(self, des: torch.Tensor):
+        """The desired image's own features (:meth:`CNSNet.encode_desired`, all four quarter
+        turns), computed when the goal image changes and kept while it stays: each step then
+        runs the backbone and the fine CNN on the current image alone."""
+        if self._goal is None or not torch.equal(self._goal[0], des):
+            with torch.inference_mode(), self._autocast():
+                self._goal = (des.clone(), self.model.encode_desired(des))
+        return self._goal[1]
+
     def _aligned_step(self, cur: torch.Tensor, des: torch.Tensor):
         """One forward of an aligning model (``model.align_passes``) with the quarter turn
         between the images taken out: the desired image is turned by k quarter turns, k the
@@ -222,12 +232,15 @@ class NeuralPolicy:
         from .model.align import corner_shift, turn_of
 
         search = self._turns is None or self._step % self.search_every == 0
+        goal = self._desired_features(des)
         k = 0 if self._turns is None else int(self._turns[0])
         start = None if search else self._start
         plane = self._plane
         for attempt in range(2):
             turned = torch.rot90(des, k, dims=(-2, -1)) if k else des
-            kwargs = {} if search else {"turns": torch.zeros(1, dtype=torch.long)}
+            kwargs = {"desired_feats": goal.turned(k)}
+            if not search:
+                kwargs["turns"] = torch.zeros(1, dtype=torch.long)
             if start is not None:
                 kwargs["start"] = start
             if plane is not None:

@@ -77,6 +77,23 @@ class ServoOutput(NamedTuple):
         return velocity(self.log_norm, self.direction)
 
 
+class DesiredFeatures(NamedTuple):
+    """What a closed loop computes once per goal (:meth:`CNSNet.encode_desired`): the parts of a
+    step that read the desired image alone, for each of its four quarter turns (a policy that
+    tracks the turn sees every one of them). Index k holds the features of
+    ``torch.rot90(desired, k, dims=(-2, -1))``."""
+
+    coarse: torch.Tensor
+    """[4, B, N, C] the backbone's coarse features (step 1)."""
+    fine: torch.Tensor
+    """[4, B, C_f, H16, W16] the fine CNN's features (step 5)."""
+
+    def turned(self, k: int) -> "DesiredFeatures":
+        """The same for the desired image turned by k quarter turns (index j: its turn by j)."""
+        order = [(k + j) % 4 for j in range(4)]
+        return DesiredFeatures(self.coarse[order], self.fine[order])
+
+
 class TurnHead(nn.Module):
     """The learned score of a quarter turn (``model.turn_head``) from the current features
     after cross attention with the turned desired image, f [M, N, C], and their dual-softmax
@@ -147,9 +164,18 @@ class CNSNet(nn.Module):
         xy = patch_positions(*grid, device) / torch.tensor([grid[1] / 2.0, grid[0] / 2.0], device=device) - 1
         return xy.T.reshape(1, 2, *grid)
 
+    @torch.no_grad()
+    def encode_desired(self, desired: torch.Tensor) -> DesiredFeatures:
+        """uint8 RGB [B, 3, H, W] -> the desired image's own features, for ``forward``'s
+        ``desired_feats`` (no gradient: a closed loop's cache; training computes them live)."""
+        x = self.normalise(torch.cat([torch.rot90(desired, k, dims=(-2, -1)) for k in range(4)]))  # [4B, ...]
+        B = desired.shape[0]
+        coarse, fine = self.backbone(x), self.fine(x)
+        return DesiredFeatures(coarse.view(4, B, *coarse.shape[1:]), fine.view(4, B, *fine.shape[1:]))
+
     def forward(self, current: torch.Tensor, desired: torch.Tensor, match_xy: torch.Tensor | None = None,
                 teacher: float = 0.0, turns: torch.Tensor | None = None, start: torch.Tensor | None = None,
-                plane_start: torch.Tensor | None = None) -> ServoOutput:
+                plane_start: torch.Tensor | None = None, desired_feats: DesiredFeatures | None = None) -> ServoOutput:
         """current, desired: uint8 RGB [B, 3, H, W], H and W multiples of the patch;
         ``match_xy`` [B, N16, 2]: the ground-truth matches, read when
         ``config.matches_from == "truth"`` (then required) or ``teacher`` > 0.
@@ -171,7 +197,9 @@ class CNSNet(nn.Module):
         (patch units, as ``align_map``) the desired image is warped by and matched once, instead
         of the search and the alignment passes (``model.track_align``: the previous step's,
         :meth:`next_alignment`); ``plane_start`` [B, 3, 3], where the plane polish's ECC starts
-        (``model.track_plane``: the previous step's ``plane_map``)."""
+        (``model.track_plane``: the previous step's ``plane_map``); ``desired_feats``: the desired
+        image's own features (:meth:`encode_desired` of ``desired``, once per goal), which the
+        step then reads instead of computing them (inference only: they carry no gradient)."""
         if current.shape != desired.shape or current.dim() != 4 or current.shape[1] != 3:
             raise ValueError(f"expected two [B, 3, H, W] images of one shape, got {tuple(current.shape)} and {tuple(desired.shape)}")
         B, _, H, W = current.shape
@@ -194,17 +222,19 @@ class CNSNet(nn.Module):
             des_seen = x[B:]  # the desired image S is over
             if self.config.align_passes:
                 # (1-3) on the desired image aligned to the current one (wide viewpoint changes).
-                S, confidence, log_S, f_cur, H, des_seen, turn_logits = self._align(x, grid, turns, start)
+                S, confidence, log_S, f_cur, H, des_seen, turn_logits = self._align(x, grid, turns, start, desired_feats)
                 coarse_xy = map_points(H, argmax_centres(S, grid))
             else:
-                # (1) coarse features, both images in one batch.
-                feats = self.backbone(x)  # [2B, N, C]
+                # (1) coarse features, both images in one batch (the desired one's given or computed).
+                feats = (self.backbone(x) if desired_feats is None
+                         else torch.cat([self.backbone(x[:B]), desired_feats.coarse[0]]))  # [2B, N, C]
                 # (2) make them distinctive.
                 f_cur, f_des = self.matcher(feats[:B], feats[B:], grid)  # [B, N, C] each
                 # (3) probabilistic matching (fp32).
                 S, confidence, log_S = score_matrix(f_cur, f_des, self.config.temperature, return_log=True)  # [B, N, N], [B, N]
                 if self.config.rotation_search:
-                    S, confidence, log_S, f_cur = self._quarter_turn_search(feats, x[B:], grid, S, confidence, log_S, f_cur)
+                    S, confidence, log_S, f_cur = self._quarter_turn_search(feats, x[B:], grid, S, confidence, log_S, f_cur,
+                                                                            desired_feats)
             if self.config.refine:
                 # (3b) sub-patch refinement and visibility; the controller reads those.
                 refined, hidden = self.refiner(x[:B], des_seen, local_expectation(S, grid), grid, return_hidden=True,
@@ -243,19 +273,21 @@ class CNSNet(nn.Module):
                 S = torch.where(seen.unsqueeze(-1) > 0, mix, S)
             if ctrl_xy is None:
                 ctrl_xy, ctrl_w = local_expectation(S, grid), confidence
-        log_norm, direction = self._control(x, grid, S, ctrl_xy, ctrl_w)
+        log_norm, direction = self._control(x, grid, S, ctrl_xy, ctrl_w,
+                                            None if desired_feats is None else desired_feats.fine[0])
         return ServoOutput(log_norm, direction, S, confidence, grid, log_S, refined, vis_logit, cert_logit, polished,
                            coarse_xy, turn_logits, H, plane_map)
 
-    def _control(self, x, grid, S, ctrl_xy, ctrl_w):
+    def _control(self, x, grid, S, ctrl_xy, ctrl_w, fine_des=None):
         """Steps (4)-(6) on normalised images x [2B, 3, H, W] (current then desired) and the score
         matrix S the controller reads; the "error" head also reads the matches ctrl_xy and their
-        weights ctrl_w. -> (log_norm [B], direction [B, 6])."""
+        weights ctrl_w; ``fine_des`` [B, Cf, H16, W16]: the desired image's fine features, if
+        already computed. -> (log_norm [B], direction [B, 6])."""
         B = x.shape[0] // 2
         # (4) the conditioning representation (fp32).
         rep = self.representation(S, grid)  # [B, R, H16, W16]
         # (5) fine features and fusion.
-        fine = self.fine(x)  # [2B, Cf, H16, W16]
+        fine = self.fine(x) if fine_des is None else torch.cat([self.fine(x[:B]), fine_des])  # [2B, Cf, H16, W16]
         coords = self.patch_coordinates(grid, x.device).expand(B, -1, -1, -1)  # [B, 2, H16, W16]
         fused = self.fusion(rep, fine[:B], fine[B:], coords)  # [B, C', H16, W16]
         # (6) the controller.
@@ -326,7 +358,7 @@ class CNSNet(nn.Module):
             return None
         return torch.from_numpy(np.stack(fits)).float()
 
-    def _align(self, x, grid, turns=None, start=None):
+    def _align(self, x, grid, turns=None, start=None, desired_feats=None):
         """``model.align_passes``: steps (1)-(3) on the desired image aligned to the current one
         (cnstrain.model.align), ``x`` [2B, 3, H, W] the normalised current then desired images.
 
@@ -339,7 +371,8 @@ class CNSNet(nn.Module):
         (``turn_select = "confidence"``), of the matching after its first alignment pass
         (``"aligned"``: each of the four is aligned), or by the learned score (``turn_head``).
         -> (S, confidence, log S, current features, H [B, 3, 3], the aligned desired image
-        [B, 3, H, W], the turn head's logits [B, 4] or None), S over the aligned image's patches."""
+        [B, 3, H, W], the turn head's logits [B, 4] or None), S over the aligned image's patches.
+        ``desired_feats``: the turned desired images' backbone features, read instead of computed."""
         B, dev = x.shape[0] // 2, x.device
         des = x[B:]
         turn_logits = None
@@ -355,9 +388,12 @@ class CNSNet(nn.Module):
             if search:
                 # the four orientations in one batch (one backbone and one matcher call)
                 turned = torch.cat([des] + [torch.rot90(des, k, dims=(-2, -1)) for k in (1, 2, 3)])
-                feats = self.backbone(torch.cat([x[:B], turned]))
-                feats_cur = feats[:B]
-                parts = self._coarse_from(feats_cur.repeat(4, 1, 1), feats[B:], grid)
+                if desired_feats is None:
+                    feats = self.backbone(torch.cat([x[:B], turned]))
+                    feats_cur, feats_des = feats[:B], feats[B:]
+                else:
+                    feats_cur, feats_des = self.backbone(x[:B]), desired_feats.coarse.flatten(0, 1)
+                parts = self._coarse_from(feats_cur.repeat(4, 1, 1), feats_des, grid)
                 H4 = torch.stack([turn_map(k, grid) for k in range(4) for _ in range(B)])  # [4B, 3, 3]
                 seen4 = turned
                 if self.config.turn_select == "aligned":
@@ -381,9 +417,13 @@ class CNSNet(nn.Module):
             else:
                 pick = [0] * B if turns is None else [int(k) % 4 for k in turns.tolist()]
                 seen = torch.stack([torch.rot90(des[b], k, dims=(-2, -1)) for b, k in enumerate(pick)])
-                feats = self.backbone(torch.cat([x[:B], seen]))
-                feats_cur = feats[:B]
-                S, confidence, log_S, f_cur = self._coarse_from(feats_cur, feats[B:], grid)
+                if desired_feats is None:
+                    feats = self.backbone(torch.cat([x[:B], seen]))
+                    feats_cur, feats_des = feats[:B], feats[B:]
+                else:
+                    feats_cur = self.backbone(x[:B])
+                    feats_des = torch.stack([desired_feats.coarse[k, b] for b, k in enumerate(pick)])
+                S, confidence, log_S, f_cur = self._coarse_from(feats_cur, feats_des, grid)
                 H = torch.stack([turn_map(k, grid) for k in pick])
             for p in range(done, self.config.align_passes):
                 kind = "similarity" if p == 0 else "homography"
@@ -416,7 +456,7 @@ class CNSNet(nn.Module):
             parts = tuple(t.index_copy(0, idx, n) for t, n in zip(parts, new))
         return parts, H, seen
 
-    def _quarter_turn_search(self, feats, des, grid, S, confidence, log_S, f_cur):
+    def _quarter_turn_search(self, feats, des, grid, S, confidence, log_S, f_cur, desired_feats=None):
         """``model.rotation_search``: the coarse matching of the current image against the
         desired one turned by k quarter turns (k = 1, 2, 3; k = 0 is what is given); per pair
         the k with the highest mean confidence, if that is above (1 + TURN_MARGIN) times k = 0's,
@@ -430,7 +470,9 @@ class CNSNet(nn.Module):
         index = torch.arange(H16 * W16, device=des.device).view(H16, W16)
         cands = [(S, confidence, log_S, f_cur)]
         for k in (1, 2, 3):
-            g_cur, g_des = self.matcher(feats[:B], self.backbone(torch.rot90(des, k, dims=(-2, -1))), grid)
+            f_des = (self.backbone(torch.rot90(des, k, dims=(-2, -1))) if desired_feats is None
+                     else desired_feats.coarse[k])
+            g_cur, g_des = self.matcher(feats[:B], f_des, grid)
             S_k, c_k, log_k = score_matrix(g_cur, g_des, self.config.temperature, return_log=True)
             back = torch.argsort(torch.rot90(index, k).flatten())  # turned position of each own patch
             cands.append((S_k[..., back], c_k, log_k[..., back], g_cur))

@@ -33,13 +33,28 @@ def rope_angles(pos: torch.Tensor, head_dim: int, theta: float = 100.0) -> torch
     return torch.cat([pos[:, :1] * freqs, pos[:, 1:2] * freqs], dim=-1)
 
 
-def apply_rope(x: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:
-    """Rotate x [..., N, D] by angles [N, D/2]; computed in fp32, returned in x's dtype.
+def rope_rotations(pos: torch.Tensor, head_dim: int, theta: float = 100.0) -> torch.Tensor:
+    """The unit complex numbers exp(i angle) [N, head_dim / 2] (complex64) of
+    :func:`rope_angles`: what :func:`apply_rope` multiplies by. A stack of blocks computes them
+    once and hands them to every block."""
+    angles = rope_angles(pos, head_dim, theta)
+    return torch.polar(torch.ones_like(angles), angles)
 
-    Channel pairs are (2m, 2m + 1)."""
+
+def apply_rope(x: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:
+    """Rotate x [..., N, D] by ``angles`` [N, D/2] (real angles, or their unit complex numbers
+    from :func:`rope_rotations`); computed in fp32 (fp64 for fp64 input), returned in x's dtype.
+
+    Channel pairs are (2m, 2m + 1): pair m, read as the complex number x_2m + i x_2m+1, is
+    multiplied by exp(i angle_m), i.e. (x_2m cos - x_2m+1 sin, x_2m sin + x_2m+1 cos), in one
+    complex product (an order of magnitude faster on a CPU than the same with cos, sin and a
+    stack of the two halves)."""
     with torch.autocast(device_type=x.device.type, enabled=False):
-        xf = x.float()
-        x1, x2 = xf[..., 0::2], xf[..., 1::2]
-        cos, sin = torch.cos(angles), torch.sin(angles)
-        out = torch.stack([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1).flatten(-2)
+        real = torch.promote_types(x.dtype, torch.float32)
+        rot = angles if angles.is_complex() else torch.polar(torch.ones_like(angles, dtype=real), angles.to(real))
+        pairs = x.to(real).reshape(*x.shape[:-1], -1, 2)
+        if pairs.stride(-1) != 1 or any(s % 2 for s in pairs.stride()[:-1]) or pairs.storage_offset() % 2:
+            pairs = pairs.contiguous()
+        z = torch.view_as_complex(pairs) * rot.to(torch.complex128 if real == torch.float64 else torch.complex64)
+        out = torch.view_as_real(z).flatten(-2)
     return out.to(x.dtype)

@@ -405,3 +405,67 @@ def test_a_batch_with_its_desired_cameras_rolled_is_the_rendered_rolled_pair():
             err = np.abs(got["match_xy"][0].numpy()[seen] - truth[seen]).max(axis=1)
             assert np.median(err) < 0.01 and (err < 0.05).mean() >= 0.9  # a depth edge may rasterise apart
             assert torch.equal(got["current"], batch["current"])
+
+
+@pytest.mark.parametrize("kw, turns", [({}, None), ({"rotation_search": True, "turn_margin": 0.0}, None),
+                                       ({"rotation_search": True, "turn_margin": 0.0, "align_passes": 1}, None),
+                                       ({"rotation_search": True, "turn_margin": 0.0, "align_passes": 1,
+                                         "turn_select": "aligned"}, None),
+                                       ({"rotation_search": True, "align_passes": 1}, torch.tensor([3, 1]))])
+def test_a_step_on_the_desired_images_cached_features_is_the_step_that_computes_them(kw, turns):
+    """encode_desired once, then forward(desired_feats=...): the same output as computing the
+    desired image's backbone and fine features inside the step, with or without the search,
+    the alignment pass and given turns, and for the desired image turned (DesiredFeatures.turned)."""
+    torch.manual_seed(1)
+    net = CNSNet(small(**kw)).eval()
+    torch.nn.init.normal_(net.refiner.net[-1].weight, std=0.1)
+    cur = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8)
+    des = torch.roll(cur, shifts=(6, -4), dims=(-2, -1))
+    with torch.no_grad():
+        goal = net.encode_desired(des)
+        assert goal.coarse.shape[:2] == (4, 2) and goal.fine.shape[:2] == (4, 2)
+        for k in (0, 1):
+            turned = torch.rot90(des, k, dims=(-2, -1))
+            a = net(cur, turned, turns=turns)
+            b = net(cur, turned, turns=turns, desired_feats=goal.turned(k))
+            for name in ("log_norm", "direction", "scores", "confidence", "refined_xy", "align_map"):
+                x, y = getattr(a, name), getattr(b, name)
+                assert (x is None) == (y is None), name
+                if x is not None:
+                    torch.testing.assert_close(y, x, rtol=1e-4, atol=1e-4, msg=name)
+
+
+@pytest.mark.usefixtures("shared_cache")
+def test_the_policy_runs_the_backbone_on_the_current_image_alone_once_it_knows_the_goal():
+    """NeuralPolicy keeps the desired image's features (all four turns) while the goal image
+    stays: after the first step the backbone sees one image a coarse matching, and a new goal
+    image (without reset) is encoded afresh, so its step equals a fresh policy's."""
+    from pathlib import Path
+
+    from cnsdata.control.policy import Observation
+    from cnstrain.export import with_model_settings
+    from cnstrain.model import load_model
+    from cnstrain.policy import NeuralPolicy
+
+    weights = Path(__file__).resolve().parents[2] / "policies" / "cpu-P-wide1-plane" / "model.safetensors"
+    model = with_model_settings(load_model(weights), ["refine_lk=true", "refine_plane=true", "turn_select=aligned"], weights)
+    cur, des, K, T_cur, T_des = rendered_turned_pair([-0.15, 0.1, 0.78])
+    sizes = []
+    forward = model.backbone.forward
+    model.backbone.forward = lambda x, *a, **k: sizes.append(len(x)) or forward(x, *a, **k)
+    policy = NeuralPolicy(model, hybrid=False)
+    obs = Observation(cur, des, K, 0.8, T_cur, T_des)
+    policy.reset(obs)
+    for _ in range(3):
+        sizes.clear()
+        policy.act(obs)
+    assert sizes == [1, 1]  # a step: the current image, then the aligned desired one
+    other = Observation(cur, np.ascontiguousarray(des[::-1]), K, 0.8, T_cur, T_des)
+    sizes.clear()
+    policy.act(other)
+    assert sizes[0] == 4  # the new goal's four turns encoded
+    with torch.inference_mode():
+        want = model.encode_desired(policy._tensor(other.desired_rgb))
+    assert torch.equal(policy._goal[1].coarse, want.coarse) and torch.equal(policy._goal[1].fine, want.fine)
+    policy.reset(other)
+    assert policy._goal is None

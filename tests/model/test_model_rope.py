@@ -28,3 +28,29 @@ def test_rotation_keeps_norms_and_dtype():
     y = apply_rope(x, a)
     assert y.dtype == torch.bfloat16
     torch.testing.assert_close(y.float().norm(dim=-1), x.float().norm(dim=-1), rtol=2e-2, atol=1e-2)
+
+
+def test_complex_product_matches_the_cos_sin_closed_form():
+    """apply_rope (one complex product) against the rotation written out with cos and sin, in
+    fp64 and in fp32, for real angles and for rope_rotations alike, on a non-contiguous input
+    (a transposed [B, N, heads, D] view, as the attention hands it over)."""
+    from cnstrain.model.rope import rope_rotations
+
+    gen = torch.Generator().manual_seed(3)
+    pos = patch_positions(4, 5)
+    for dtype in (torch.float64, torch.float32):
+        x = torch.randn(2, 20, 3, 16, dtype=dtype, generator=gen).transpose(1, 2)  # [B, heads, N, D]
+        a = rope_angles(pos, 16).to(dtype)
+        x1, x2 = x[..., 0::2], x[..., 1::2]
+        slow = torch.stack([x1 * torch.cos(a) - x2 * torch.sin(a), x1 * torch.sin(a) + x2 * torch.cos(a)], -1).flatten(-2)
+        for angles in (a, rope_rotations(pos, 16)):
+            y = apply_rope(x, angles)
+            assert y.dtype == dtype and y.shape == x.shape
+            exact = dtype == torch.float64 and not angles.is_complex()  # rope_rotations are complex64
+            torch.testing.assert_close(y, slow, rtol=0, atol=1e-12 if exact else 1e-5)
+
+
+def test_gradient_flows_through_the_rotation():
+    x = torch.randn(1, 2, 6, 8, dtype=torch.float64, requires_grad=True)
+    a = rope_angles(patch_positions(2, 3), 8).double()
+    torch.autograd.gradcheck(lambda t: apply_rope(t, a), (x,))
