@@ -54,11 +54,6 @@ class StepInfo:
     """Whether the hybrid law produced the returned velocity."""
     velocity: np.ndarray
     """(6,) the returned velocity."""
-    height_share: float | None = None
-    """``model.ground_guard``: the current camera's height above the ground plane as a share of
-    the desired camera's, from the plane polish's homography (None: no homography this step)."""
-    guarded: bool = False
-    """Whether the ground guard removed a translation towards the plane from the velocity."""
 
 
 @dataclass(frozen=True)
@@ -90,28 +85,6 @@ def card_settings(weights: Path) -> CardSettings:
     if not 0.0 <= arrive < 10.0 or (kalman is not None and not (kalman[0] > 0 and kalman[1] > 0)):
         raise UserError("card.json: arrive must be in [0, 10) and kalman's q and r positive", card)
     return CardSettings(arrive, kalman)
-
-
-def keep_off_plane(v: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, bool]:
-    """``v`` (6,) [nu; omega] with its translation nu changed as little as possible (least
-    squares) so that it moves towards none of the planes of unit ``normals`` [M, 3] (camera
-    frame, pointing at the plane; M <= 3): n . nu <= 0 for each n, the exact projection onto
-    that cone (its active constraints enumerated); the rotation is kept. -> (velocity, whether
-    it changed)."""
-    from itertools import combinations
-
-    nu = np.asarray(v[:3], np.float64)
-    N = np.asarray(normals, np.float64).reshape(-1, 3)
-    if (N @ nu <= 1e-12).all():
-        return np.asarray(v, np.float64).copy(), False
-    best = np.zeros(3)  # all constraints active: the origin is always feasible
-    for size in range(1, len(N) + 1):
-        for active in combinations(range(len(N)), size):
-            A = N[list(active)]  # project nu onto the subspace A x = 0
-            x = nu - A.T @ np.linalg.lstsq(A @ A.T, A @ nu, rcond=None)[0]
-            if (N @ x <= 1e-9).all() and np.linalg.norm(x - nu) < np.linalg.norm(best - nu):
-                best = x
-    return np.concatenate([best, np.asarray(v[3:], np.float64)]), True
 
 
 class NeuralPolicy:
@@ -233,36 +206,10 @@ class NeuralPolicy:
             v = hybrid_velocity(T_des_cur, xn_c, xn_d, Z_des=obs.d_star)
         else:
             v = v_real
-        share, guarded = None, False
-        if self.model.config.ground_guard and out.plane_map is not None:
-            view = self.ground_view(out.plane_map[0], k, out.grid, obs.K)
-            if view is not None:
-                share = view.height_ratio
-                if share < self.model.config.ground_guard:
-                    v, guarded = keep_off_plane(v, view.normals)
         if self.arrive and float(np.linalg.norm(v_norm)) < self.arrive:
             v = np.zeros(6)
-        self.last = StepInfo(v_norm, v_real, xg_c, xg_d, hybrid, v, share, guarded)
+        self.last = StepInfo(v_norm, v_real, xg_c, xg_d, hybrid, v)
         return v
-
-    def ground_view(self, plane_map: torch.Tensor, k: int, grid: tuple[int, int], K_real: Intrinsics):
-        """The ground plane seen from the current camera (cnsdata.geometry.plane.PlaneView,
-        ``height_ratio`` = d_c / d_d) from the plane polish's homography ``plane_map`` [3, 3]
-        (OpenCV pixels of the network's images, current to the desired image turned by ``k``
-        quarter turns); None where the polish found none."""
-        from cnsdata.geometry.plane import plane_from_homography
-
-        from .model.align import turn_map
-
-        H = plane_map.double().cpu().numpy()
-        if not np.isfinite(H).all():
-            return None
-        to_corner = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])  # OpenCV pixels -> K's convention
-        H = to_corner @ H @ np.linalg.inv(to_corner)
-        if k:  # the turned image's pixels -> the desired image's own
-            S = np.diag([float(self.patch), float(self.patch), 1.0])
-            H = S @ turn_map(k, grid).numpy() @ np.linalg.inv(S) @ H
-        return plane_from_homography(H, K_real.scaled(self.size, self.size).K)
 
     def _desired_features(self, des: torch.Tensor):
         """The desired image's own features (:meth:`CNSNet.encode_desired`, all four quarter

@@ -188,14 +188,6 @@ class ModelConfig:
     homography fitted to the matches over the pyramid; a step whose warm start aligns worse
     than the plane polish's threshold takes the usual path."""
 
-    ground_guard: float = optional_key(0.0)
-    """With ``refine_plane``, in a closed loop: the policy reads from each step's plane
-    homography the current camera's height above the ground plane as a share of the desired
-    camera's (cnsdata.geometry.plane: the homography's determinant, no depth needed) and, where
-    that share is below ``ground_guard``, removes from the command the translation towards the
-    plane (along each normal the homography allows): a camera far below its goal's height is
-    never driven further down, whatever the matches say (0: off). Images, not weights."""
-
     match_certainty: bool = optional_key(False)
     """With ``refine``: a head on the refiner's last hidden layer (it sees both crops) giving
     the logit that the true landing point is within the refiner's reach (one patch of the
@@ -285,10 +277,6 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.track_within must be a number of patches >= 0, got {self.track_within!r}")
         if self.track_plane and not self.refine_plane:
             raise ValueError("ModelConfig.track_plane needs refine_plane = true (it tracks the plane polish)")
-        if isinstance(self.ground_guard, bool) or not isinstance(self.ground_guard, (int, float)) or not 0 <= self.ground_guard < 1:
-            raise ValueError(f"ModelConfig.ground_guard must be a height share in [0, 1), got {self.ground_guard!r}")
-        if self.ground_guard and not self.refine_plane:
-            raise ValueError("ModelConfig.ground_guard needs refine_plane = true (it reads the plane polish's homography)")
         if not isinstance(self.match_certainty, bool):
             raise ValueError(f"ModelConfig.match_certainty must be true or false, got {self.match_certainty!r}")
         if self.match_certainty and not self.refine:
