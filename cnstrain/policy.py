@@ -34,6 +34,7 @@ from cnsdata.control.policy import Observation
 from cnsdata.errors import UserError
 
 from .model import CNSNet, load_model
+from .model.network import DesiredFeatures
 from .model.matching import true_score_matrix
 from .model.rope import patch_positions
 
@@ -121,7 +122,7 @@ class NeuralPolicy:
         self._turns: torch.Tensor | None = None  # the quarter turn the next step starts from
         self._start: torch.Tensor | None = None  # its alignment map (model.track_align)
         self._plane: torch.Tensor | None = None  # its plane homography (model.track_plane)
-        self._goal: tuple[torch.Tensor, object] | None = None  # (desired image, its DesiredFeatures)
+        self._goal: tuple[torch.Tensor, DesiredFeatures] | None = None  # the desired image and its features
         self._step = 0
         self.size = model.config.image_size
         self.patch = model.config.patch
@@ -211,7 +212,7 @@ class NeuralPolicy:
         self.last = StepInfo(v_norm, v_real, xg_c, xg_d, hybrid, v)
         return v
 
-    def _desired_features(self, des: torch.Tensor):
+    def _desired_features(self, des: torch.Tensor) -> DesiredFeatures:
         """The desired image's own features (:meth:`CNSNet.encode_desired`, all four quarter
         turns), computed when the goal image changes and kept while it stays: each step then
         runs the backbone and the fine CNN on the current image alone."""

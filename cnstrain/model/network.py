@@ -226,15 +226,14 @@ class CNSNet(nn.Module):
                 coarse_xy = map_points(H, argmax_centres(S, grid))
             else:
                 # (1) coarse features, both images in one batch (the desired one's given or computed).
-                feats = (self.backbone(x) if desired_feats is None
-                         else torch.cat([self.backbone(x[:B]), desired_feats.coarse[0]]))  # [2B, N, C]
+                feats_cur, feats_des = self._features(x[:B], x[B:], None if desired_feats is None else desired_feats.coarse[0])
                 # (2) make them distinctive.
-                f_cur, f_des = self.matcher(feats[:B], feats[B:], grid)  # [B, N, C] each
+                f_cur, f_des = self.matcher(feats_cur, feats_des, grid)  # [B, N, C] each
                 # (3) probabilistic matching (fp32).
                 S, confidence, log_S = score_matrix(f_cur, f_des, self.config.temperature, return_log=True)  # [B, N, N], [B, N]
                 if self.config.rotation_search:
-                    S, confidence, log_S, f_cur = self._quarter_turn_search(feats, x[B:], grid, S, confidence, log_S, f_cur,
-                                                                            desired_feats)
+                    S, confidence, log_S, f_cur = self._quarter_turn_search(feats_cur, x[B:], grid, S, confidence, log_S,
+                                                                            f_cur, desired_feats)
             if self.config.refine:
                 # (3b) sub-patch refinement and visibility; the controller reads those.
                 refined, hidden = self.refiner(x[:B], des_seen, local_expectation(S, grid), grid, return_hidden=True,
@@ -321,14 +320,21 @@ class CNSNet(nn.Module):
     def TURN_MARGIN(self, value: float) -> None:
         self.__dict__["_turn_margin"] = float(value)
 
+    def _features(self, cur: torch.Tensor, des: torch.Tensor, des_feats: torch.Tensor | None = None):
+        """Step (1) for normalised current images [B, ...] and desired ones [M, ...] in one
+        backbone call, or for the current ones alone where the desired ones' features
+        ``des_feats`` [M, N, C] are given (a closed loop's cache). -> ([B, N, C], [M, N, C])."""
+        if des_feats is not None:
+            return self.backbone(cur), des_feats
+        feats = self.backbone(torch.cat([cur, des]))
+        return feats[:len(cur)], feats[len(cur):]
+
     def _coarse(self, cur, des_img, grid, current_is_image: bool = False):
         """Steps (1)-(3) against another desired image (normalised [B, 3, H, W]), from the
         current image's backbone features [B, N, C] (or, with ``current_is_image``, the image
         itself, both in one backbone call): (S, confidence, log S, current features)."""
         if current_is_image:
-            B = cur.shape[0]
-            feats = self.backbone(torch.cat([cur, des_img]))
-            return self._coarse_from(feats[:B], feats[B:], grid)
+            return self._coarse_from(*self._features(cur, des_img), grid)
         return self._coarse_from(cur, self.backbone(des_img), grid)
 
     def _coarse_from(self, feats_cur, feats_des, grid):
@@ -388,11 +394,8 @@ class CNSNet(nn.Module):
             if search:
                 # the four orientations in one batch (one backbone and one matcher call)
                 turned = torch.cat([des] + [torch.rot90(des, k, dims=(-2, -1)) for k in (1, 2, 3)])
-                if desired_feats is None:
-                    feats = self.backbone(torch.cat([x[:B], turned]))
-                    feats_cur, feats_des = feats[:B], feats[B:]
-                else:
-                    feats_cur, feats_des = self.backbone(x[:B]), desired_feats.coarse.flatten(0, 1)
+                feats_cur, feats_des = self._features(x[:B], turned,
+                                                      None if desired_feats is None else desired_feats.coarse.flatten(0, 1))
                 parts = self._coarse_from(feats_cur.repeat(4, 1, 1), feats_des, grid)
                 H4 = torch.stack([turn_map(k, grid) for k in range(4) for _ in range(B)])  # [4B, 3, 3]
                 seen4 = turned
@@ -417,12 +420,8 @@ class CNSNet(nn.Module):
             else:
                 pick = [0] * B if turns is None else [int(k) % 4 for k in turns.tolist()]
                 seen = torch.stack([torch.rot90(des[b], k, dims=(-2, -1)) for b, k in enumerate(pick)])
-                if desired_feats is None:
-                    feats = self.backbone(torch.cat([x[:B], seen]))
-                    feats_cur, feats_des = feats[:B], feats[B:]
-                else:
-                    feats_cur = self.backbone(x[:B])
-                    feats_des = torch.stack([desired_feats.coarse[k, b] for b, k in enumerate(pick)])
+                feats_cur, feats_des = self._features(x[:B], seen, None if desired_feats is None else
+                                                      torch.stack([desired_feats.coarse[k, b] for b, k in enumerate(pick)]))
                 S, confidence, log_S, f_cur = self._coarse_from(feats_cur, feats_des, grid)
                 H = torch.stack([turn_map(k, grid) for k in pick])
             for p in range(done, self.config.align_passes):
@@ -456,8 +455,9 @@ class CNSNet(nn.Module):
             parts = tuple(t.index_copy(0, idx, n) for t, n in zip(parts, new))
         return parts, H, seen
 
-    def _quarter_turn_search(self, feats, des, grid, S, confidence, log_S, f_cur, desired_feats=None):
-        """``model.rotation_search``: the coarse matching of the current image against the
+    def _quarter_turn_search(self, feats_cur, des, grid, S, confidence, log_S, f_cur, desired_feats=None):
+        """``model.rotation_search``: the coarse matching of the current image (its backbone
+        features ``feats_cur`` [B, N, C]) against the
         desired one turned by k quarter turns (k = 1, 2, 3; k = 0 is what is given); per pair
         the k with the highest mean confidence, if that is above (1 + TURN_MARGIN) times k = 0's,
         its S and log S re-indexed so that column j is again the desired image's own patch j (a
@@ -472,7 +472,7 @@ class CNSNet(nn.Module):
         for k in (1, 2, 3):
             f_des = (self.backbone(torch.rot90(des, k, dims=(-2, -1))) if desired_feats is None
                      else desired_feats.coarse[k])
-            g_cur, g_des = self.matcher(feats[:B], f_des, grid)
+            g_cur, g_des = self.matcher(feats_cur, f_des, grid)
             S_k, c_k, log_k = score_matrix(g_cur, g_des, self.config.temperature, return_log=True)
             back = torch.argsort(torch.rot90(index, k).flatten())  # turned position of each own patch
             cands.append((S_k[..., back], c_k, log_k[..., back], g_cur))

@@ -55,6 +55,6 @@ def apply_rope(x: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:
         pairs = x.to(real).reshape(*x.shape[:-1], -1, 2)
         if pairs.stride(-1) != 1 or any(s % 2 for s in pairs.stride()[:-1]) or pairs.storage_offset() % 2:
             pairs = pairs.contiguous()
-        z = torch.view_as_complex(pairs) * rot.to(torch.complex128 if real == torch.float64 else torch.complex64)
-        out = torch.view_as_real(z).flatten(-2)
+        z = torch.view_as_complex(pairs)
+        out = torch.view_as_real(z * rot.to(z.dtype)).flatten(-2)
     return out.to(x.dtype)
