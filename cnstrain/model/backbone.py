@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from .blocks import Block
-from .rope import patch_positions, rope_rotations
+from .rope import grid_rotations
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -38,7 +38,7 @@ class RopeViT(nn.Module):
         x = self.patch_embed(x)  # [B, C, H16, W16]
         h16, w16 = x.shape[-2:]
         x = x.flatten(2).transpose(1, 2)  # [B, N, C]
-        angles = rope_rotations(patch_positions(h16, w16, x.device), x.shape[-1] // self.heads, self.rope_theta)
+        angles = grid_rotations(h16, w16, x.shape[-1] // self.heads, self.rope_theta, x.device)
         for blk in self.blocks:
             x = blk(x, angles)
         return self.norm(x)

@@ -21,7 +21,7 @@ from torch import nn
 
 from .blocks import Block
 from .config import CONTROLLER_HEADS
-from .rope import patch_positions, rope_rotations
+from .rope import grid_rotations, patch_positions
 from .velocity import sigma_inv
 
 
@@ -49,7 +49,7 @@ class Controller(nn.Module):
         ``weight`` [B, N] in [0, 1] (its visibility; 0: not seen)."""
         h16, w16 = fused.shape[-2:]
         x = fused.flatten(2).transpose(1, 2)  # [B, N, C]
-        angles = rope_rotations(patch_positions(h16, w16, x.device), x.shape[-1] // self.heads, self.rope_theta)
+        angles = grid_rotations(h16, w16, x.shape[-1] // self.heads, self.rope_theta, x.device)
         for blk in self.blocks:
             x = blk(x, angles)
         x = self.norm(x)

@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from .blocks import Block
-from .rope import patch_positions, rope_rotations
+from .rope import grid_rotations
 
 
 class MatchingTransformer(nn.Module):
@@ -27,7 +27,7 @@ class MatchingTransformer(nn.Module):
     def forward(self, f_cur: torch.Tensor, f_des: torch.Tensor, grid: tuple[int, int]):
         """f_cur, f_des [B, N, C] (same grid (H16, W16)) -> the same, made distinctive."""
         B = f_cur.shape[0]
-        angles = rope_rotations(patch_positions(*grid, f_cur.device), f_cur.shape[-1] // self.heads, self.rope_theta)
+        angles = grid_rotations(*grid, f_cur.shape[-1] // self.heads, self.rope_theta, f_cur.device)
         x = torch.cat([f_cur, f_des], dim=0)  # [2B, N, C]: both images in one call
         for kind, layer in zip(self.kinds, self.layers):
             if kind == "self":

@@ -429,6 +429,10 @@ class CNSNet(nn.Module):
                 (S, confidence, log_S, f_cur), H, seen = self._align_pass((S, confidence, log_S, f_cur), H, seen, des,
                                                                           feats_cur, grid, kind,
                                                                           match=p < self.config.align_passes - 1)
+        if done == self.config.align_passes and not torch.is_grad_enabled():
+            # the aligned search's own pass matched every pair against its final alignment
+            # already (a pair whose fit failed, against its turned image): nothing to redo
+            return S, confidence, log_S, f_cur, H.to(dev, torch.float32), seen, turn_logits
         # the last matching, of every pair against its final alignment, with gradient (the
         # current image's features again only where the backbone learns)
         learns = torch.is_grad_enabled() and any(q.requires_grad for q in self.backbone.parameters())

@@ -212,7 +212,10 @@ coefficient flags the pairs whose alignment failed (on the near val pairs it cor
 with the share of matches more than 6 px off); on the tuning pairs 0.6 gave the lowest
 direction term of 0.4-0.8."""
 PLANE_ITERATIONS = 50
-"""``plane_polish``: ECC iterations per pyramid level."""
+"""``plane_polish``: ECC iterations per pyramid level, at most."""
+PLANE_EPS = 1e-5
+"""``plane_polish``: ECC stops on a level once an iteration changes the correlation
+coefficient by less than this."""
 PLANE_MARGIN = 1.0
 """``plane_polish``: a patch whose match on the plane lands farther than this many patches
 outside the desired image keeps the similarity polish: it is not seen there, and beyond the
@@ -271,7 +274,8 @@ def apply_homography(H, pts):
         return q[:, :2] / q[:, 2:3]
 
 
-def ecc_homography(current, desired, H0, levels: int = PLANE_LEVELS, iterations: int = PLANE_ITERATIONS):
+def ecc_homography(current, desired, H0, levels: int = PLANE_LEVELS, iterations: int = PLANE_ITERATIONS,
+                   eps: float | None = None):
     """OpenCV's ECC image alignment (enhanced correlation coefficient) of two grey images
     [H, W] (uint8): the homography H [3, 3] (OpenCV pixel coordinates, desired = H current)
     that maximises the correlation of ``current`` with ``desired`` warped back by it, refined
@@ -284,7 +288,7 @@ def ecc_homography(current, desired, H0, levels: int = PLANE_LEVELS, iterations:
     pyramid = [(current.astype(np.float32), desired.astype(np.float32))]
     for _ in range(levels):
         pyramid.append((cv2.pyrDown(pyramid[-1][0]), cv2.pyrDown(pyramid[-1][1])))
-    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iterations, 1e-5)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iterations, PLANE_EPS if eps is None else eps)
     for level in range(levels, -1, -1):
         T = np.diag([0.5 ** level, 0.5 ** level, 1.0])  # pyrDown: full-resolution pixel x sits at x / 2
         try:

@@ -9,6 +9,8 @@ network run at any resolution. Positions are in patch units. Under autocast RoPE
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import torch
 
 
@@ -39,6 +41,15 @@ def rope_rotations(pos: torch.Tensor, head_dim: int, theta: float = 100.0) -> to
     once and hands them to every block."""
     angles = rope_angles(pos, head_dim, theta)
     return torch.polar(torch.ones_like(angles), angles)
+
+
+@lru_cache(maxsize=64)
+def grid_rotations(h16: int, w16: int, head_dim: int, theta: float = 100.0, device=None) -> torch.Tensor:
+    """:func:`rope_rotations` of the patch centres of an h16 x w16 grid, computed once per grid,
+    head dimension, theta and device and shared by every call after (a closed loop asks for
+    the same grid several times a step). Read-only: the caller must not write into it."""
+    with torch.no_grad(), torch.inference_mode(False):
+        return rope_rotations(patch_positions(h16, w16, device), head_dim, theta)
 
 
 def apply_rope(x: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:

@@ -99,6 +99,18 @@ def test_aligned_turn_selection_keeps_the_turn_whose_alignment_matches_best():
     assert best == 3
     assert torch.allclose(got.log_scores, each[best].log_scores, atol=1e-4)
     assert torch.allclose(got.align_map, each[best].align_map, atol=1e-4)
+    # without gradient the search's own pass is the final matching (two matcher calls: the four
+    # turns, then the four aligned); with gradient the chosen pair is matched once more, live
+    calls = []
+    forward = net.matcher.forward
+    net.matcher.forward = lambda *a, **k: calls.append(a[0].shape[0]) or forward(*a, **k)
+    with torch.no_grad():
+        net(cur, des)
+    assert calls == [4, 4]
+    calls.clear()
+    live = net(cur, des)
+    assert calls == [4, 4, 1] and live.log_scores.requires_grad
+    torch.testing.assert_close(live.log_scores.detach(), got.log_scores, atol=1e-5, rtol=0)
 
 
 def test_aligned_network_is_equivariant_to_quarter_turns_of_the_desired_image_and_consistent():

@@ -2,7 +2,7 @@
 
 import torch
 
-from cnstrain.model.rope import apply_rope, patch_positions, rope_angles
+from cnstrain.model.rope import apply_rope, grid_rotations, patch_positions, rope_angles, rope_rotations
 
 
 def test_logits_depend_on_relative_position_only():
@@ -54,3 +54,16 @@ def test_gradient_flows_through_the_rotation():
     x = torch.randn(1, 2, 6, 8, dtype=torch.float64, requires_grad=True)
     a = rope_angles(patch_positions(2, 3), 8).double()
     torch.autograd.gradcheck(lambda t: apply_rope(t, a), (x,))
+
+
+def test_grid_rotations_are_computed_once_and_equal_the_direct_ones():
+    a = grid_rotations(5, 7, 16, 100.0, torch.device("cpu"))
+    assert grid_rotations(5, 7, 16, 100.0, torch.device("cpu")) is a  # cached
+    assert not a.requires_grad and not a.is_inference()
+    torch.testing.assert_close(a, rope_rotations(patch_positions(5, 7), 16, 100.0), rtol=0, atol=0)
+    assert not torch.equal(grid_rotations(7, 5, 16, 100.0, torch.device("cpu")), a[:35])  # another grid, other angles
+    with torch.inference_mode():  # first asked for inside inference mode, still usable with autograd after
+        b = grid_rotations(3, 3, 8, 50.0, torch.device("cpu"))
+    x = torch.randn(1, 9, 8, requires_grad=True)
+    apply_rope(x, b).sum().backward()
+    assert x.grad is not None
