@@ -213,9 +213,13 @@ with the share of matches more than 6 px off); on the tuning pairs 0.6 gave the 
 direction term of 0.4-0.8."""
 PLANE_ITERATIONS = 50
 """``plane_polish``: ECC iterations per pyramid level, at most."""
-PLANE_EPS = 1e-5
+PLANE_EPS = 1e-3
 """``plane_polish``: ECC stops on a level once an iteration changes the correlation
-coefficient by less than this."""
+coefficient by less than this. At 1e-5 it ran to PLANE_ITERATIONS on most pairs; 1e-3 left the
+direction term of the val pairs as it was (near 0.1108 -> 0.1118, cns 0.1387 -> 0.1383, default
+0.2774 -> 0.2775; 1e-4 in between) and the tuning episodes drawn apart from the benchmark no
+worse (32 of 36 against 30), at about a third of ECC's time in a closed loop near the goal
+(docs/notebook.md, 2026-12-22)."""
 PLANE_MARGIN = 1.0
 """``plane_polish``: a patch whose match on the plane lands farther than this many patches
 outside the desired image keeps the similarity polish: it is not seen there, and beyond the
