@@ -23,7 +23,7 @@ class RunLog:
         if not enabled:
             return
         if self.path.exists():
-            kept = [ln for ln in self.path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= start_step]
+            kept = [ln for ln in _complete_lines(self.path.read_text()) if json.loads(ln)["step"] <= start_step]
             atomic_write_text(self.path, "".join(ln + "\n" for ln in kept))
         try:
             from torch.utils.tensorboard import SummaryWriter
@@ -47,10 +47,19 @@ class RunLog:
             self.tb.close()
 
 
+def _complete_lines(text: str) -> list[str]:
+    """The non-empty lines of a metrics log that were written whole: a row is appended with its
+    newline, so a last line without one is a row still being written (a live run) or cut by a
+    kill, and is left out."""
+    lines = text.split("\n")[:-1]  # what follows the last newline is unfinished
+    return [ln for ln in lines if ln.strip()]
+
+
 def read_metrics(run_dir: str | Path) -> list[dict]:
-    """The rows of ``run_dir/metrics.jsonl`` in order ([] when there is none)."""
+    """The rows of ``run_dir/metrics.jsonl`` in order ([] when there is none); safe to call
+    while the run is writing it (a row not yet written whole is not returned)."""
     p = Path(run_dir) / "metrics.jsonl"
-    return [json.loads(ln) for ln in p.read_text().splitlines() if ln.strip()] if p.exists() else []
+    return [json.loads(ln) for ln in _complete_lines(p.read_text())] if p.exists() else []
 
 
 def plot_losses(run_dir: Path) -> Path | None:
