@@ -279,7 +279,7 @@ def apply_homography(H, pts):
 
 
 def ecc_homography(current, desired, H0, levels: int = PLANE_LEVELS, iterations: int = PLANE_ITERATIONS,
-                   eps: float | None = None):
+                   eps: float = PLANE_EPS):
     """OpenCV's ECC image alignment (enhanced correlation coefficient) of two grey images
     [H, W] (uint8): the homography H [3, 3] (OpenCV pixel coordinates, desired = H current)
     that maximises the correlation of ``current`` with ``desired`` warped back by it, refined
@@ -292,7 +292,7 @@ def ecc_homography(current, desired, H0, levels: int = PLANE_LEVELS, iterations:
     pyramid = [(current.astype(np.float32), desired.astype(np.float32))]
     for _ in range(levels):
         pyramid.append((cv2.pyrDown(pyramid[-1][0]), cv2.pyrDown(pyramid[-1][1])))
-    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iterations, PLANE_EPS if eps is None else eps)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iterations, eps)
     for level in range(levels, -1, -1):
         T = np.diag([0.5 ** level, 0.5 ** level, 1.0])  # pyrDown: full-resolution pixel x sits at x / 2
         try:
