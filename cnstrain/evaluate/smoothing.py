@@ -3,7 +3,9 @@
 Each of the six velocity components is a constant-velocity process (state: the component and
 its rate), ``Q = Q_discrete_white_noise(2, dt, q)`` per component and measurement noise ``r``
 on the component. The filter runs in the unit world (nu / d*, omega), so one (q, r) pair suits
-every scene scale, and it is re-initialised at the first step of each episode.
+every scene scale, and it is re-initialised at the first step of each episode. A step on which
+the wrapped policy has no estimate (``last_failed``) commands zero, not the filter's
+extrapolation, and the filter starts afresh at the next estimate.
 """
 
 from __future__ import annotations
@@ -49,6 +51,9 @@ class KalmanSmoothed:
 
     def act(self, obs: Observation) -> np.ndarray:
         v = np.asarray(self.policy.act(obs), dtype=np.float64)
+        if self.last_failed:
+            self.kf = None
+            return np.zeros(6)
         z = np.concatenate([v[:3] / obs.d_star, v[3:]])
         if self.kf is None:
             self.kf = self._new_filter(z)
