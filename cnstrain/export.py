@@ -135,7 +135,7 @@ def chain_entry(chain: str | Path) -> dict:
 
 
 def export_policy(run: str | Path, out: str | Path, results: list[str] = (), half: bool = True, arrive: float = 0.0,
-                  unsure_turns: int = 0, kalman: tuple[float, float] | None = None, model_settings: list[str] = (), baselines: list[str] = (),
+                  kalman: tuple[float, float] | None = None, model_settings: list[str] = (), baselines: list[str] = (),
                   about: str = "", limits: list[str] = (), chain: str | Path | None = None) -> Path:
     """Write the run's latest weights (fp16 unless ``half`` is False), its recipe, a card and
     the model card (README.md, :mod:`cnstrain.model_card`).
@@ -144,8 +144,7 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
     what ``cnstrain eval`` applies unless told otherwise): ``arrive`` (> 0), its arrival
     threshold (``cnstrain val --arrival`` suggests one; also read by
     :meth:`cnstrain.policy.NeuralPolicy.from_checkpoint`), and ``kalman`` (q, r), the loop's
-    Kalman smoothing of its command, and ``unsure_turns`` (> 0), the turn changes after which it
-    holds still (:class:`cnstrain.policy.NeuralPolicy`). ``model_settings`` (``KEY=VALUE``) change model config keys
+    Kalman smoothing of its command. ``model_settings`` (``KEY=VALUE``) change model config keys
     that leave the weights as they are (:func:`with_model_settings`); the card lists them.
     ``results`` and ``baselines`` are ``cnstrain eval`` folders of this policy and of what it
     is compared with; ``about``, ``limits`` and ``chain`` (the chain recipe that makes it) are
@@ -208,8 +207,6 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
         chain_card = None
     if arrive:
         card["arrive"] = float(arrive)
-    if unsure_turns:
-        card["unsure_turns"] = int(unsure_turns)
     if kalman is not None:
         card["kalman"] = {"q": float(kalman[0]), "r": float(kalman[1])}
     if model_settings:
@@ -237,9 +234,6 @@ def configure_parser(p) -> None:
     p.add_argument("--fp32", action="store_true", help="keep fp32 weights (default: fp16, half the size)")
     p.add_argument("--arrive", type=float, default=0.0, metavar="SPEED",
                    help="the policy's arrival threshold, stored in card.json (see cnstrain val --arrival)")
-    p.add_argument("--unsure-turns", type=int, default=0, metavar="N",
-                   help="the policy holds still once its tracked quarter turn has changed N times in an episode "
-                        "(stored in card.json; 0: never)")
     p.add_argument("--kalman", action="store_true",
                    help="the policy runs with the loop's Kalman smoothing of its command (stored in card.json; "
                         "cnstrain eval applies it unless given --no-kalman)")
@@ -260,13 +254,11 @@ def configure_parser(p) -> None:
 def run(args) -> int:
     if not 0.0 <= args.arrive < 10.0:
         raise UserError(f"--arrive must be in [0, 10), got {args.arrive}")
-    if args.unsure_turns < 0:
-        raise UserError(f"--unsure-turns must be at least 0 (0: never), got {args.unsure_turns}")
     if not (args.kalman_q > 0 and args.kalman_r > 0):
         raise UserError(f"--kalman-q and --kalman-r must be positive, got {args.kalman_q} and {args.kalman_r}")
     kalman = (args.kalman_q, args.kalman_r) if args.kalman else None
-    out = export_policy(args.run, args.out, args.results, half=not args.fp32, arrive=args.arrive, unsure_turns=args.unsure_turns,
-                        kalman=kalman, model_settings=args.model, baselines=args.baselines, about=args.about, limits=args.limit,
+    out = export_policy(args.run, args.out, args.results, half=not args.fp32, arrive=args.arrive, kalman=kalman,
+                        model_settings=args.model, baselines=args.baselines, about=args.about, limits=args.limit,
                         chain=args.chain)
     print(f"cnstrain export: wrote {out}/model.safetensors, recipe.json, card.json and README.md")
     return 0

@@ -59,8 +59,6 @@ def _runs_with(card: dict) -> str:
         parts.append("model settings " + ", ".join(f"`{m}`" for m in card["model_settings"]))
     if card.get("arrive"):
         parts.append(f"arrival threshold {card['arrive']:g}")
-    if card.get("unsure_turns"):
-        parts.append(f"holds still once its tracked quarter turn has changed {card['unsure_turns']} times in an episode")
     return "; ".join(parts) or "the network alone (no smoothing, no arrival threshold)"
 
 

@@ -66,9 +66,6 @@ class CardSettings:
     """Arrival threshold on the predicted normalised speed (0: none; ``export --arrive``)."""
     kalman: tuple[float, float] | None = None
     """(q, r) of the loop's Kalman smoothing of the command (None: none; ``export --kalman``)."""
-    unsure_turns: int = 0
-    """Turn changes after which the policy holds still (:class:`NeuralPolicy`'s ``unsure_turns``;
-    0: never; ``export --unsure-turns``)."""
 
 
 def card_settings(weights: Path) -> CardSettings:
@@ -84,14 +81,11 @@ def card_settings(weights: Path) -> CardSettings:
         arrive = float(d.get("arrive", 0.0))
         k = d.get("kalman")
         kalman = None if k is None else (float(k["q"]), float(k["r"]))
-        unsure = d.get("unsure_turns", 0)
-        if isinstance(unsure, bool) or not isinstance(unsure, int):
-            raise TypeError
     except (ValueError, TypeError, AttributeError, KeyError):
-        raise UserError("card.json: not a policy card (bad JSON, arrive, kalman or unsure_turns value)", card) from None
-    if not 0.0 <= arrive < 10.0 or (kalman is not None and not (kalman[0] > 0 and kalman[1] > 0)) or unsure < 0:
-        raise UserError("card.json: arrive must be in [0, 10), kalman's q and r positive, unsure_turns >= 0", card)
-    return CardSettings(arrive, kalman, unsure)
+        raise UserError("card.json: not a policy card (bad JSON, arrive or kalman value)", card) from None
+    if not 0.0 <= arrive < 10.0 or (kalman is not None and not (kalman[0] > 0 and kalman[1] > 0)):
+        raise UserError("card.json: arrive must be in [0, 10) and kalman's q and r positive", card)
+    return CardSettings(arrive, kalman)
 
 
 class NeuralPolicy:
@@ -111,17 +105,11 @@ class NeuralPolicy:
     step also starts from the previous step's alignment (one coarse matching instead of two) and
     plane homography (ECC warm-started); the search steps and a step whose turn moved start
     afresh (docs/model.md).
-    ``unsure_turns``: know when it does not know. Once the quarter turn the policy tracks has
-    changed this many times in an episode (the turn searches keep reading the orientation
-    between the images differently: on tuning episodes the converging ones changed it at most
-    a few times, early, and the ones that went into the ground a dozen times and more), the
-    policy holds still for the rest of the episode and reports no estimate (``last_failed``),
-    so the loop ends the episode as lost instead of following matches it cannot trust (0: off).
     """
 
     def __init__(self, model: CNSNet, hybrid: bool = True, focal_aware: bool = True,
                  device: str | torch.device = "cpu", amp: bool = False, name: str = "cnsv2", arrive: float = 0.0,
-                 search_every: int = 10, unsure_turns: int = 0):
+                 search_every: int = 10):
         self.model = model.to(device).eval()
         self.device = torch.device(device)
         self.hybrid, self.focal_aware, self.amp, self.name = hybrid, focal_aware, amp, name
@@ -131,11 +119,6 @@ class NeuralPolicy:
         if search_every < 1:
             raise ValueError(f"search_every must be >= 1, got {search_every}")
         self.search_every = int(search_every)
-        if unsure_turns < 0:
-            raise ValueError(f"unsure_turns must be >= 0 (0: off), got {unsure_turns}")
-        self.unsure_turns = int(unsure_turns)
-        self.turn_changes = 0  # how often the tracked quarter turn changed in this episode
-        self.last_failed = False  # the last step held still: the policy did not trust its estimate
         self._turns: torch.Tensor | None = None  # the quarter turn the next step starts from
         self._start: torch.Tensor | None = None  # its alignment map (model.track_align)
         self._plane: torch.Tensor | None = None  # its plane homography (model.track_plane)
@@ -160,8 +143,6 @@ class NeuralPolicy:
             path = path / "model.safetensors"
         if kwargs.get("arrive") is None:
             kwargs["arrive"] = card_settings(path).arrive
-        if kwargs.get("unsure_turns") is None:
-            kwargs["unsure_turns"] = card_settings(path).unsure_turns
         return cls(load_model(path, kwargs.get("device", "cpu")), **kwargs)
 
     def _tensor(self, rgb: np.ndarray) -> torch.Tensor:
@@ -177,7 +158,6 @@ class NeuralPolicy:
         network), so one policy object serves any sequence of episodes."""
         self.last = None
         self._turns, self._start, self._plane, self._goal, self._step = None, None, None, None, 0
-        self.turn_changes, self.last_failed = 0, False
 
     def _autocast(self):
         if self.amp:
@@ -196,15 +176,7 @@ class NeuralPolicy:
         xy, _ = coarse_matches(d_cur, d_des, K, K, relative_pose(obs.T_world_des, obs.T_world_cur), grid)
         return torch.from_numpy(xy)[None].to(self.device)
 
-    @property
-    def unsure(self) -> bool:
-        """Whether the policy no longer trusts its estimate (``unsure_turns``) this episode."""
-        return bool(self.unsure_turns) and self.turn_changes >= self.unsure_turns
-
     def act(self, obs: Observation) -> np.ndarray:
-        if self.unsure:  # it stays so for the episode: nothing to compute
-            self.last_failed = True
-            return np.zeros(6)
         cur, des = self._tensor(obs.current_rgb), self._tensor(obs.desired_rgb)
         match_xy = self._true_matches(obs) if self.needs_depth else None
         if self.model.config.align_passes:
@@ -238,8 +210,7 @@ class NeuralPolicy:
         if self.arrive and float(np.linalg.norm(v_norm)) < self.arrive:
             v = np.zeros(6)
         self.last = StepInfo(v_norm, v_real, xg_c, xg_d, hybrid, v)
-        self.last_failed = self.unsure  # this step's turn change may have been the one too many
-        return np.zeros(6) if self.last_failed else v
+        return v
 
     def _desired_features(self, des: torch.Tensor) -> DesiredFeatures:
         """The desired image's own features (:meth:`CNSNet.encode_desired`, all four quarter
@@ -282,10 +253,7 @@ class NeuralPolicy:
                 break
             # the tracked maps are in the frame of the old turn: the new one starts afresh
             k, search, start, plane = (k + extra) % 4, False, None, None
-        new = (k + extra) % 4
-        if self._turns is not None and new != int(self._turns[0]):
-            self.turn_changes += 1
-        self._turns = torch.tensor([new])
+        self._turns = torch.tensor([(k + extra) % 4])
         # what the next step starts from (model.track_align / track_plane), while the turn holds
         held, c = extra == 0, self.model.config
         self._start = self._plane = None

@@ -48,10 +48,6 @@ def configure_parser(p) -> None:
                    help="neural policy: command zero once the predicted normalised speed is below SPEED "
                         "(the network judges itself arrived; 0: off; default: the exported policy's own, "
                         "from its card.json, else off)")
-    p.add_argument("--unsure-turns", type=int, default=None, metavar="N",
-                   help="neural policy: hold still (no estimate; the episode ends lost) once the quarter turn it "
-                        "tracks has changed N times in an episode (0: off; default: the exported policy's own, "
-                        "from its card.json, else off)")
     p.add_argument("--kalman", action=argparse.BooleanOptionalAction, default=None,
                    help="smooth the commanded velocity with a Kalman filter (--no-kalman: do not; default: as the "
                         "exported policy's card.json says, else off)")
@@ -90,8 +86,6 @@ def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path 
         card = card_settings(Path(spec.policy))  # how the exported policy is meant to run
         if spec.arrive is None:  # its own threshold (0 without a card)
             opts["arrive"] = card.arrive
-        if spec.unsure_turns is None:
-            opts["unsure_turns"] = card.unsure_turns
         if opts.get("kalman") is None and card.kalman is not None:
             opts["kalman"] = True
         if opts.get("kalman") and card.kalman is not None:
@@ -110,8 +104,6 @@ def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path 
     options_out = {"hybrid": spec.hybrid, "focal_aware": spec.focal_aware, "kalman": spec.kalman}
     if spec.neural and spec.arrive:
         options_out["arrive"] = spec.arrive
-    if spec.neural and spec.unsure_turns:
-        options_out["unsure_turns"] = spec.unsure_turns
     if spec.kalman:
         options_out.update(kalman_q=spec.kalman_q, kalman_r=spec.kalman_r)
     res = build_results(label or spec.label(), spec.policy, b, results, options_out, loop)
@@ -150,8 +142,6 @@ def run(args) -> int:
         raise UserError("--episodes must be at least 1")
     if args.arrive is not None and not 0.0 <= args.arrive < 10.0:
         raise UserError(f"--arrive must be in [0, 10), got {args.arrive}")
-    if args.unsure_turns is not None and args.unsure_turns < 0:
-        raise UserError(f"--unsure-turns must be at least 0 (0: off), got {args.unsure_turns}")
     for name in ("kalman_q", "kalman_r"):
         if getattr(args, name) is not None and not getattr(args, name) > 0:
             raise UserError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
@@ -161,8 +151,7 @@ def run(args) -> int:
     res = evaluate_policy(policy, bench, args.out, args.workers, args.episodes, plots=not args.no_plots,
                           progress=not args.no_progress, label=args.label, max_steps=args.max_steps, hybrid=not args.no_hybrid,
                           focal_aware=not args.focal_unaware, kalman=args.kalman, kalman_q=args.kalman_q,
-                          kalman_r=args.kalman_r, device=args.device, arrive=args.arrive,
-                          unsure_turns=args.unsure_turns)
+                          kalman_r=args.kalman_r, device=args.device, arrive=args.arrive)
     s = res["summary"]
     print(f"cnstrain eval: {res['label']} on {res['bench']['name']}: SR {sr_text(s)}, "
           f"TE {pm(s['te_mm']['success'])} mm, RE {pm(s['re_deg']['success'])} deg (successes); "

@@ -44,9 +44,6 @@ class PolicySpec:
     arrive: float | None = None
     """Neural policy: command zero once its predicted normalised speed is below this (0: off;
     None: the exported policy's own threshold, from its card.json)."""
-    unsure_turns: int | None = None
-    """Neural policy: hold still once its tracked quarter turn has changed this many times in an
-    episode (0: off; None: the exported policy's own, from its card.json)."""
     dt: float = 1.0 / 50.0
     device: str = "cpu"
     torch_threads: int = 1
@@ -72,8 +69,6 @@ class PolicySpec:
             extra.append("Kalman")
         if self.neural and self.arrive:
             extra.append(f"arrive {self.arrive:g}")
-        if self.neural and self.unsure_turns:
-            extra.append(f"unsure after {self.unsure_turns} turns")
         return base + (f" ({', '.join(extra)})" if extra else "")
 
 
@@ -126,8 +121,7 @@ def build_policy(spec: PolicySpec):
 
         torch.set_num_threads(max(1, spec.torch_threads))
         policy = NeuralPolicy.from_checkpoint(spec.policy, hybrid=spec.hybrid, focal_aware=spec.focal_aware,
-                                              device=spec.device, arrive=spec.arrive,
-                                              unsure_turns=spec.unsure_turns)
+                                              device=spec.device, arrive=spec.arrive)
     if spec.kalman:
         from .smoothing import KalmanSmoothed
 

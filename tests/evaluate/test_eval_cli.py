@@ -125,19 +125,11 @@ def test_an_exported_policys_card_settings_apply_unless_overridden(tmp_path, cap
     assert off["label"] == "cnsv2 policy" and not off["options"]["kalman"]
     mine = evaluate_policy(str(d), bench, None, workers=1, plots=False, kalman_r=0.5)
     assert (mine["options"]["kalman_q"], mine["options"]["kalman_r"]) == (2.0, 0.5)
-    (d / "card.json").write_text(json.dumps({"kalman": {"q": 2.0, "r": 0.01}, "unsure_turns": 6}))
-    assert card_settings(d / "model.safetensors") == CardSettings(0.0, (2.0, 0.01), 6)
-    gated = evaluate_policy(str(d), bench, None, workers=1, plots=False)
-    assert gated["label"] == "cnsv2 policy (Kalman, unsure after 6 turns)" and gated["options"]["unsure_turns"] == 6
-    assert "unsure_turns" not in evaluate_policy(str(d), bench, None, workers=1, plots=False, unsure_turns=0)["options"]
     m = write_manifest(bench, tmp_path / "t-card.json")
     (d / "card.json").write_text(json.dumps({"kalman": {"q": -1, "r": 0.01}}))
     assert main(["eval", "--policy", str(d), "--bench", str(m), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
-    (d / "card.json").write_text(json.dumps({"unsure_turns": 2.5}))
-    assert main(["eval", "--policy", str(d), "--bench", str(m), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
     assert main(["eval", "--policy", str(d), "--bench", str(m), "--out", str(tmp_path / "o"), "--kalman-q", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 3 and str(d / "card.json") in err[0] and "kalman" in err[0]
-    assert str(d / "card.json") in err[1] and "unsure_turns" in err[1]
-    assert "--kalman-q must be positive" in err[2]
+    assert len(err) == 2 and str(d / "card.json") in err[0] and "kalman" in err[0]
+    assert "--kalman-q must be positive" in err[1]
     assert not (tmp_path / "o").exists()

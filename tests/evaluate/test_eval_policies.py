@@ -156,3 +156,26 @@ def test_kalman_keeps_a_constant_and_reduces_noise():
     k.reset(obs)
     out = np.array([k.act(obs) for _ in range(300)])
     assert np.std(out[100:] - const) < 0.5 * np.std(np.array(noisy)[100:] - const)
+
+
+class _Failing(_Sequence):
+    """A scripted policy whose None entries are steps without an estimate (zero, flagged)."""
+
+    def act(self, obs):
+        v = super().act(obs)
+        self.last_failed = v is None
+        return np.zeros(6) if v is None else v
+
+
+def test_kalman_commands_zero_without_an_estimate_and_starts_afresh_after():
+    """A step on which the wrapped policy has no estimate commands zero, not the filter's
+    extrapolation of the steps before (which would keep the camera moving on nothing), and the
+    first estimate after it is taken as it is (a new filter starts at its first measurement)."""
+    obs = Observation(None, None, Intrinsics.canonical(64), 0.5)
+    a, b = np.array([0.1, -0.2, 0.05, 0.01, 0.02, -0.03]), np.array([-0.05, 0.1, 0.0, 0.02, 0.0, 0.01])
+    k = KalmanSmoothed(_Failing([a] * 20 + [None] * 3 + [b] * 5))
+    k.reset(obs)
+    out = [k.act(obs) for _ in range(28)]
+    assert np.abs(out[19] - a).max() < 1e-6
+    assert all(np.array_equal(v, np.zeros(6)) for v in out[20:23])
+    np.testing.assert_array_equal(out[23], b)

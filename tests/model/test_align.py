@@ -309,61 +309,6 @@ def test_the_policy_takes_quarter_turns_of_the_desired_view_out_exactly():
 
 
 @pytest.mark.usefixtures("shared_cache")
-def test_an_unsure_policy_holds_still_once_its_tracked_turn_has_changed_too_often():
-    """``unsure_turns``: a desired view whose roll flips by half a turn every step makes the
-    tracked turn change every step; the policy returns what the ungated one returns until the
-    change that reaches the count, then zero with ``last_failed`` for the rest of the episode,
-    without running the network, and reset() starts counting afresh. The loop's Kalman
-    smoothing commands zero on such a step instead of its extrapolation."""
-    from pathlib import Path
-
-    from cnsdata.control.policy import Observation
-    from cnstrain.evaluate.smoothing import KalmanSmoothed
-    from cnstrain.export import with_model_settings
-    from cnstrain.model import load_model
-    from cnstrain.policy import NeuralPolicy
-
-    weights = Path(__file__).resolve().parents[2] / "policies" / "cpu-P-wide1-plane" / "model.safetensors"
-    model = with_model_settings(load_model(weights), ["refine_lk=true", "refine_plane=true", "turn_select=aligned"],
-                                weights)
-    cur, des, K, T_cur, T_des = rendered_turned_pair([-0.15, 0.1, 0.78])
-    calls = []
-    forward = model.matcher.forward
-    model.matcher.forward = lambda *a, **k: calls.append(1) or forward(*a, **k)
-    rolls = (0, 2, 0, 2, 0)
-
-    def run(policy):
-        obs = Observation(cur, des, K, 0.8, T_cur, T_des)
-        policy.reset(obs)
-        out = []
-        for j in rolls:
-            obs.desired_rgb = np.ascontiguousarray(np.rot90(des, j))
-            n = len(calls)
-            v = policy.act(obs)
-            out.append((v, policy.last_failed, len(calls) - n))
-        return out
-
-    free = NeuralPolicy(model, hybrid=False, search_every=1)
-    ungated = run(free)
-    assert free.turn_changes == 4 and not any(f for _, f, _ in ungated)
-    gated = NeuralPolicy(model, hybrid=False, search_every=1, unsure_turns=3)
-    steps = run(gated)
-    for (v, failed, n), (w, _, _) in zip(steps[:3], ungated):
-        assert not failed and n > 0
-        np.testing.assert_array_equal(v, w)
-    assert steps[3][1] and steps[3][2] > 0 and not steps[3][0].any()  # the third change: the network ran, zero out
-    assert steps[4][1] and steps[4][2] == 0 and not steps[4][0].any()  # after it: nothing computed
-    assert gated.unsure
-    gated.reset(None)
-    assert gated.turn_changes == 0 and not gated.unsure and not gated.last_failed
-
-    smoothed = KalmanSmoothed(NeuralPolicy(model, hybrid=False, search_every=1, unsure_turns=3))
-    out = run(smoothed)
-    assert [f for _, f, _ in out] == [False, False, False, True, True]
-    assert out[2][0].any() and not out[3][0].any() and not out[4][0].any()
-
-
-@pytest.mark.usefixtures("shared_cache")
 def test_a_tracking_policy_matches_once_a_step_and_keeps_its_maps_in_the_turned_frame():
     """model.track_align / track_plane: after the first step (the quarter-turn search) every step
     runs one coarse matching, from the similarity fitted to the previous step's matches, and the
