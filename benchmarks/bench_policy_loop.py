@@ -10,7 +10,8 @@ counted), the frames per second that makes, and where the time goes: the coarse 
 alignment (``CNSNet._align``, or backbone and matcher without alignment), the refiner, the
 polish, the controller and the rest (resize, denormalisation, gravity centres, the hybrid law).
 The policies run one after the other on the same episodes, so on a shared machine run them in
-one call and compare their ratios.
+one call and compare their ratios. Before and after the runs it times a reference matrix product
+(:func:`reference_gflops`): the machine's speed of the day, to set beside the milliseconds.
 
     .venv/bin/python benchmarks/bench_policy_loop.py                       # the shipped policy, 3 episodes of sim-v1-near
     .venv/bin/python benchmarks/bench_policy_loop.py --policy policies/cpu-P-wide1-plane \\
@@ -87,6 +88,28 @@ def time_policy(path: str, bench, episodes: list[int], renderer) -> dict:
     return {"steps": steps, "ms": ms, "fps": 1000.0 / ms["act"]}
 
 
+def reference_gflops(repeats: int = 7, calls: int = 400) -> float:
+    """The machine's speed right now on the kind of work a step is made of: GFLOPS of a
+    [256, 128] x [128, 512] fp32 product (one MLP layer of the backbone on four images' tokens)
+    on the current torch threads, the median of ``repeats`` timings. On a shared machine the
+    same step has taken twice as long on one day as on another: a step's milliseconds times
+    this figure is comparable across days, the milliseconds alone are not."""
+    import statistics
+
+    import torch
+
+    a, w = torch.randn(256, 128), torch.randn(512, 128)
+    for _ in range(50):
+        torch.nn.functional.linear(a, w)
+    rates = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        for _ in range(calls):
+            torch.nn.functional.linear(a, w)
+        rates.append(2 * 256 * 128 * 512 * calls / (time.perf_counter() - t) / 1e9)
+    return statistics.median(rates)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--policy", action="append", help=f"policy folder or run (repeatable; default {SHIPPED})")
@@ -109,6 +132,8 @@ def main(argv=None):
     episodes = [int(e) for e in a.episodes.split(",")]
     print(f"# act() in the closed loop: {a.bench}, episodes {a.episodes}, {a.threads} thread(s), "
           f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}\n")
+    before = reference_gflops()
+    print(f"reference product before the runs: {before:.1f} GFLOPS\n")
     print("| policy | steps | act ms | FPS | matching ms | refiner ms | polish ms | controller ms | rest ms |")
     print("|---|---|---|---|---|---|---|---|---|")
     for path in a.policy or [SHIPPED]:
@@ -117,6 +142,7 @@ def main(argv=None):
         print(f"| `{path}` | {r['steps']} | {m['act']:.1f} | {r['fps']:.1f} | {m.get('matching', 0):.1f} | "
               f"{m.get('refiner', 0):.1f} | {m.get('polish', 0):.1f} | {m.get('controller', 0):.1f} | {m['rest']:.1f} |",
               flush=True)
+    print(f"\nreference product after the runs: {reference_gflops():.1f} GFLOPS (before: {before:.1f})")
 
 
 if __name__ == "__main__":
