@@ -11,7 +11,7 @@ alignment (``CNSNet._align``, or backbone and matcher without alignment), the re
 polish, the controller and the rest (resize, denormalisation, gravity centres, the hybrid law).
 The policies run one after the other on the same episodes, so on a shared machine run them in
 one call and compare their ratios. Before and after the runs it times a reference matrix product
-(:func:`reference_gflops`): the machine's speed of the day, to set beside the milliseconds.
+(:func:`reference_gflops`): a record of the machine's state, not a correction of the figures.
 
     .venv/bin/python benchmarks/bench_policy_loop.py                       # the shipped policy, 3 episodes of sim-v1-near
     .venv/bin/python benchmarks/bench_policy_loop.py --policy policies/cpu-P-wide1-plane \\
@@ -91,9 +91,10 @@ def time_policy(path: str, bench, episodes: list[int], renderer) -> dict:
 def reference_gflops(repeats: int = 7, calls: int = 400) -> float:
     """The machine's speed right now on the kind of work a step is made of: GFLOPS of a
     [256, 128] x [128, 512] fp32 product (one MLP layer of the backbone on four images' tokens)
-    on the current torch threads, the median of ``repeats`` timings. On a shared machine the
-    same step has taken twice as long on one day as on another: a step's milliseconds times
-    this figure is comparable across days, the milliseconds alone are not."""
+    on the current torch threads, the median of ``repeats`` timings. On this shared machine the
+    same step has taken twice as long on one day as on another; the figure records what the
+    machine did for a cache-resident product at the time. It does not correct the milliseconds:
+    on the slow day it read 33 GFLOPS, no lower than on quicker runs (docs/performance.md)."""
     import statistics
 
     import torch
