@@ -94,7 +94,8 @@ def reference_gflops(repeats: int = 7, calls: int = 400) -> float:
     on the current torch threads, the median of ``repeats`` timings. On this shared machine the
     same step has taken twice as long on one day as on another; the figure records what the
     machine did for a cache-resident product at the time. It does not correct the milliseconds:
-    on the slow day it read 33 GFLOPS, no lower than on quicker runs (docs/performance.md)."""
+    on a slow day it read 33 GFLOPS idle and 25 under load while the step took 104 and 107 ms
+    (docs/performance.md)."""
     import statistics
 
     import torch
