@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import time
 from collections import defaultdict
@@ -132,8 +131,9 @@ def main(argv=None):
     cam = bench.recipe.camera
     renderer = Renderer(cam.width, cam.height, engine=bench.recipe.renderer)
     episodes = [int(e) for e in a.episodes.split(",")]
-    print(f"# act() in the closed loop: {a.bench}, episodes {a.episodes}, {a.threads} thread(s), "
-          f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}\n")
+    from machine import describe
+
+    print(f"# act() in the closed loop: {a.bench}, episodes {a.episodes}, {a.threads} thread(s), {describe()}\n")
     before = reference_gflops()
     print(f"reference product before the runs: {before:.1f} GFLOPS\n")
     print("| policy | steps | act ms | FPS | matching ms | refiner ms | polish ms | controller ms | rest ms |")
