@@ -10,8 +10,9 @@ The folder holds what a user needs to run the policy and to know where it came f
   source's name, size and recipe hash (the datasets' own ``dataset.json``), the ``init_from``
   chain of a staged run, and the summaries of the closed-loop results given with
   ``--results`` (``cnstrain eval`` output folders), and how the policy is meant to run: its
-  arrival threshold (``--arrive``) and Kalman smoothing (``--kalman``), which ``cnstrain eval``
-  applies unless told otherwise.
+  arrival threshold (``--arrive``), Kalman smoothing (``--kalman``) and when it holds still for
+  want of confident matches (``--unsure-confidence``), which ``cnstrain eval`` applies unless
+  told otherwise.
 
 Every file is written atomically (a temporary file renamed into place).
 """
@@ -135,6 +136,7 @@ def chain_entry(chain: str | Path) -> dict:
 
 
 def export_policy(run: str | Path, out: str | Path, results: list[str] = (), half: bool = True, arrive: float = 0.0,
+                  unsure: tuple[float, int] | None = None,
                   kalman: tuple[float, float] | None = None, model_settings: list[str] = (), baselines: list[str] = (),
                   about: str = "", limits: list[str] = (), chain: str | Path | None = None) -> Path:
     """Write the run's latest weights (fp16 unless ``half`` is False), its recipe, a card and
@@ -143,8 +145,9 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
     The card also says how the policy is meant to run (:class:`cnstrain.policy.CardSettings`,
     what ``cnstrain eval`` applies unless told otherwise): ``arrive`` (> 0), its arrival
     threshold (``cnstrain val --arrival`` suggests one; also read by
-    :meth:`cnstrain.policy.NeuralPolicy.from_checkpoint`), and ``kalman`` (q, r), the loop's
-    Kalman smoothing of its command. ``model_settings`` (``KEY=VALUE``) change model config keys
+    :meth:`cnstrain.policy.NeuralPolicy.from_checkpoint`), ``unsure`` (confidence, steps), when
+    it holds still for want of confident matches, and ``kalman`` (q, r), the loop's Kalman
+    smoothing of its command. ``model_settings`` (``KEY=VALUE``) change model config keys
     that leave the weights as they are (:func:`with_model_settings`); the card lists them.
     ``results`` and ``baselines`` are ``cnstrain eval`` folders of this policy and of what it
     is compared with; ``about``, ``limits`` and ``chain`` (the chain recipe that makes it) are
@@ -207,6 +210,8 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
         chain_card = None
     if arrive:
         card["arrive"] = float(arrive)
+    if unsure is not None:
+        card["unsure"] = {"confidence": float(unsure[0]), "steps": int(unsure[1])}
     if kalman is not None:
         card["kalman"] = {"q": float(kalman[0]), "r": float(kalman[1])}
     if model_settings:
@@ -234,6 +239,10 @@ def configure_parser(p) -> None:
     p.add_argument("--fp32", action="store_true", help="keep fp32 weights (default: fp16, half the size)")
     p.add_argument("--arrive", type=float, default=0.0, metavar="SPEED",
                    help="the policy's arrival threshold, stored in card.json (see cnstrain val --arrival)")
+    p.add_argument("--unsure-confidence", type=float, default=0.0, metavar="C",
+                   help="the policy holds still once its mean match confidence has stayed below C for "
+                        "--unsure-steps steps (stored in card.json; 0: never)")
+    p.add_argument("--unsure-steps", type=int, default=10, metavar="N", help="with --unsure-confidence (default 10)")
     p.add_argument("--kalman", action="store_true",
                    help="the policy runs with the loop's Kalman smoothing of its command (stored in card.json; "
                         "cnstrain eval applies it unless given --no-kalman)")
@@ -256,8 +265,13 @@ def run(args) -> int:
         raise UserError(f"--arrive must be in [0, 10), got {args.arrive}")
     if not (args.kalman_q > 0 and args.kalman_r > 0):
         raise UserError(f"--kalman-q and --kalman-r must be positive, got {args.kalman_q} and {args.kalman_r}")
+    if not 0.0 <= args.unsure_confidence < 1.0 or args.unsure_steps < 1:
+        raise UserError(f"--unsure-confidence must be in [0, 1) and --unsure-steps at least 1, got "
+                        f"{args.unsure_confidence} and {args.unsure_steps}")
     kalman = (args.kalman_q, args.kalman_r) if args.kalman else None
-    out = export_policy(args.run, args.out, args.results, half=not args.fp32, arrive=args.arrive, kalman=kalman,
+    unsure = (args.unsure_confidence, args.unsure_steps) if args.unsure_confidence else None
+    out = export_policy(args.run, args.out, args.results, half=not args.fp32, arrive=args.arrive, unsure=unsure,
+                        kalman=kalman,
                         model_settings=args.model, baselines=args.baselines, about=args.about, limits=args.limit,
                         chain=args.chain)
     print(f"cnstrain export: wrote {out}/model.safetensors, recipe.json, card.json and README.md")

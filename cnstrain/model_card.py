@@ -59,6 +59,9 @@ def _runs_with(card: dict) -> str:
         parts.append("model settings " + ", ".join(f"`{m}`" for m in card["model_settings"]))
     if card.get("arrive"):
         parts.append(f"arrival threshold {card['arrive']:g}")
+    if card.get("unsure"):
+        u = card["unsure"]
+        parts.append(f"holds still once its mean match confidence stays below {u['confidence']:g} for {u['steps']} steps")
     return "; ".join(parts) or "the network alone (no smoothing, no arrival threshold)"
 
 

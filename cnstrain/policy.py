@@ -66,6 +66,9 @@ class CardSettings:
     """Arrival threshold on the predicted normalised speed (0: none; ``export --arrive``)."""
     kalman: tuple[float, float] | None = None
     """(q, r) of the loop's Kalman smoothing of the command (None: none; ``export --kalman``)."""
+    unsure: tuple[float, int] | None = None
+    """(confidence, steps) of :class:`NeuralPolicy`'s ``unsure_confidence`` and ``unsure_steps``
+    (None: none; ``export --unsure-confidence``)."""
 
 
 def card_settings(weights: Path) -> CardSettings:
@@ -81,11 +84,17 @@ def card_settings(weights: Path) -> CardSettings:
         arrive = float(d.get("arrive", 0.0))
         k = d.get("kalman")
         kalman = None if k is None else (float(k["q"]), float(k["r"]))
+        u = d.get("unsure")
+        unsure = None if u is None else (float(u["confidence"]), u["steps"])
+        if unsure is not None and (isinstance(unsure[1], bool) or not isinstance(unsure[1], int)):
+            raise TypeError
     except (ValueError, TypeError, AttributeError, KeyError):
-        raise UserError("card.json: not a policy card (bad JSON, arrive or kalman value)", card) from None
-    if not 0.0 <= arrive < 10.0 or (kalman is not None and not (kalman[0] > 0 and kalman[1] > 0)):
-        raise UserError("card.json: arrive must be in [0, 10) and kalman's q and r positive", card)
-    return CardSettings(arrive, kalman)
+        raise UserError("card.json: not a policy card (bad JSON, arrive, kalman or unsure value)", card) from None
+    if (not 0.0 <= arrive < 10.0 or (kalman is not None and not (kalman[0] > 0 and kalman[1] > 0))
+            or (unsure is not None and not (0.0 < unsure[0] < 1.0 and unsure[1] >= 1))):
+        raise UserError("card.json: arrive must be in [0, 10), kalman's q and r positive, unsure's confidence in "
+                        "(0, 1) and its steps at least 1", card)
+    return CardSettings(arrive, kalman, unsure)
 
 
 class NeuralPolicy:
@@ -105,11 +114,17 @@ class NeuralPolicy:
     step also starts from the previous step's alignment (one coarse matching instead of two) and
     plane homography (ECC warm-started); the search steps and a step whose turn moved start
     afresh (docs/model.md).
+    ``unsure_confidence``, ``unsure_steps``: know when it does not know. Once the mean
+    dual-softmax confidence of the coarse matching the controller read has stayed below
+    ``unsure_confidence`` for ``unsure_steps`` steps in a row, the policy holds still for the
+    rest of the episode and reports no estimate (``last_failed``), so the loop ends the episode
+    as lost where the camera is, instead of following matches it cannot trust (0: off; the
+    threshold is chosen on tuning episodes, docs/benchmark.md).
     """
 
     def __init__(self, model: CNSNet, hybrid: bool = True, focal_aware: bool = True,
                  device: str | torch.device = "cpu", amp: bool = False, name: str = "cnsv2", arrive: float = 0.0,
-                 search_every: int = 10):
+                 search_every: int = 10, unsure_confidence: float = 0.0, unsure_steps: int = 10):
         self.model = model.to(device).eval()
         self.device = torch.device(device)
         self.hybrid, self.focal_aware, self.amp, self.name = hybrid, focal_aware, amp, name
@@ -119,6 +134,12 @@ class NeuralPolicy:
         if search_every < 1:
             raise ValueError(f"search_every must be >= 1, got {search_every}")
         self.search_every = int(search_every)
+        if not 0.0 <= unsure_confidence < 1.0 or unsure_steps < 1:
+            raise ValueError(f"unsure_confidence must be in [0, 1) and unsure_steps at least 1, got "
+                             f"{unsure_confidence} and {unsure_steps}")
+        self.unsure_confidence, self.unsure_steps = float(unsure_confidence), int(unsure_steps)
+        self._doubtful = 0  # steps in a row with the mean confidence below unsure_confidence
+        self.last_failed = False  # the last step held still: the policy does not trust its estimate
         self._turns: torch.Tensor | None = None  # the quarter turn the next step starts from
         self._start: torch.Tensor | None = None  # its alignment map (model.track_align)
         self._plane: torch.Tensor | None = None  # its plane homography (model.track_plane)
@@ -141,8 +162,13 @@ class NeuralPolicy:
         path = Path(path)
         if path.is_dir():
             path = path / "model.safetensors"
+        card = card_settings(path)
         if kwargs.get("arrive") is None:
-            kwargs["arrive"] = card_settings(path).arrive
+            kwargs["arrive"] = card.arrive
+        if kwargs.get("unsure_confidence") is None:
+            kwargs["unsure_confidence"], kwargs["unsure_steps"] = card.unsure or (0.0, 10)
+        elif kwargs.get("unsure_steps") is None:
+            kwargs["unsure_steps"] = card.unsure[1] if card.unsure else 10
         return cls(load_model(path, kwargs.get("device", "cpu")), **kwargs)
 
     def _tensor(self, rgb: np.ndarray) -> torch.Tensor:
@@ -158,6 +184,7 @@ class NeuralPolicy:
         network), so one policy object serves any sequence of episodes."""
         self.last = None
         self._turns, self._start, self._plane, self._goal, self._step = None, None, None, None, 0
+        self._doubtful, self.last_failed = 0, False
 
     def _autocast(self):
         if self.amp:
@@ -176,7 +203,15 @@ class NeuralPolicy:
         xy, _ = coarse_matches(d_cur, d_des, K, K, relative_pose(obs.T_world_des, obs.T_world_cur), grid)
         return torch.from_numpy(xy)[None].to(self.device)
 
+    @property
+    def unsure(self) -> bool:
+        """Whether the policy no longer trusts its estimate this episode (``unsure_confidence``)."""
+        return bool(self.unsure_confidence) and self._doubtful >= self.unsure_steps
+
     def act(self, obs: Observation) -> np.ndarray:
+        if self.unsure:  # it stays so for the episode: nothing to compute
+            self.last_failed = True
+            return np.zeros(6)
         cur, des = self._tensor(obs.current_rgb), self._tensor(obs.desired_rgb)
         match_xy = self._true_matches(obs) if self.needs_depth else None
         if self.model.config.align_passes:
@@ -198,6 +233,7 @@ class NeuralPolicy:
         v_real = denormalize_velocity(v_norm, obs.K, obs.d_star, K_canonical=K_can, focal_aware=self.focal_aware)
 
         conf = out.confidence[0].double().cpu().numpy()
+        self._doubtful = self._doubtful + 1 if float(conf.mean()) < self.unsure_confidence else 0
         xg_c, xg_d = gravity_centres(self._matching_rows(out), conf, xy, xy_des)
         n16 = out.grid[0] * out.grid[1]
         hybrid = self.hybrid and use_hybrid(xg_c, xg_d, n16)
@@ -210,7 +246,8 @@ class NeuralPolicy:
         if self.arrive and float(np.linalg.norm(v_norm)) < self.arrive:
             v = np.zeros(6)
         self.last = StepInfo(v_norm, v_real, xg_c, xg_d, hybrid, v)
-        return v
+        self.last_failed = self.unsure  # this step may have been the one too many
+        return np.zeros(6) if self.last_failed else v
 
     def _desired_features(self, des: torch.Tensor) -> DesiredFeatures:
         """The desired image's own features (:meth:`CNSNet.encode_desired`, all four quarter

@@ -48,6 +48,12 @@ def configure_parser(p) -> None:
                    help="neural policy: command zero once the predicted normalised speed is below SPEED "
                         "(the network judges itself arrived; 0: off; default: the exported policy's own, "
                         "from its card.json, else off)")
+    p.add_argument("--unsure-confidence", type=float, default=None, metavar="C",
+                   help="neural policy: hold still once the mean match confidence has stayed below C for "
+                        "--unsure-steps steps (the episode ends lost; 0: off; default: the exported policy's own, "
+                        "from its card.json, else off)")
+    p.add_argument("--unsure-steps", type=int, default=None, metavar="N",
+                   help="steps in a row for --unsure-confidence (default: the card's, else 10)")
     p.add_argument("--kalman", action=argparse.BooleanOptionalAction, default=None,
                    help="smooth the commanded velocity with a Kalman filter (--no-kalman: do not; default: as the "
                         "exported policy's card.json says, else off)")
@@ -86,6 +92,11 @@ def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path 
         card = card_settings(Path(spec.policy))  # how the exported policy is meant to run
         if spec.arrive is None:  # its own threshold (0 without a card)
             opts["arrive"] = card.arrive
+        if spec.unsure_confidence is None:
+            opts["unsure_confidence"], card_steps = card.unsure or (0.0, 10)
+            opts.setdefault("unsure_steps", card_steps)
+        elif spec.unsure_steps is None:
+            opts["unsure_steps"] = card.unsure[1] if card.unsure else 10
         if opts.get("kalman") is None and card.kalman is not None:
             opts["kalman"] = True
         if opts.get("kalman") and card.kalman is not None:
@@ -104,6 +115,8 @@ def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path 
     options_out = {"hybrid": spec.hybrid, "focal_aware": spec.focal_aware, "kalman": spec.kalman}
     if spec.neural and spec.arrive:
         options_out["arrive"] = spec.arrive
+    if spec.neural and spec.unsure_confidence:
+        options_out.update(unsure_confidence=spec.unsure_confidence, unsure_steps=spec.unsure_steps)
     if spec.kalman:
         options_out.update(kalman_q=spec.kalman_q, kalman_r=spec.kalman_r)
     res = build_results(label or spec.label(), spec.policy, b, results, options_out, loop)
@@ -142,6 +155,10 @@ def run(args) -> int:
         raise UserError("--episodes must be at least 1")
     if args.arrive is not None and not 0.0 <= args.arrive < 10.0:
         raise UserError(f"--arrive must be in [0, 10), got {args.arrive}")
+    if args.unsure_confidence is not None and not 0.0 <= args.unsure_confidence < 1.0:
+        raise UserError(f"--unsure-confidence must be in [0, 1), got {args.unsure_confidence}")
+    if args.unsure_steps is not None and args.unsure_steps < 1:
+        raise UserError(f"--unsure-steps must be at least 1, got {args.unsure_steps}")
     for name in ("kalman_q", "kalman_r"):
         if getattr(args, name) is not None and not getattr(args, name) > 0:
             raise UserError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
@@ -151,7 +168,8 @@ def run(args) -> int:
     res = evaluate_policy(policy, bench, args.out, args.workers, args.episodes, plots=not args.no_plots,
                           progress=not args.no_progress, label=args.label, max_steps=args.max_steps, hybrid=not args.no_hybrid,
                           focal_aware=not args.focal_unaware, kalman=args.kalman, kalman_q=args.kalman_q,
-                          kalman_r=args.kalman_r, device=args.device, arrive=args.arrive)
+                          kalman_r=args.kalman_r, device=args.device, arrive=args.arrive,
+                          unsure_confidence=args.unsure_confidence, unsure_steps=args.unsure_steps)
     s = res["summary"]
     print(f"cnstrain eval: {res['label']} on {res['bench']['name']}: SR {sr_text(s)}, "
           f"TE {pm(s['te_mm']['success'])} mm, RE {pm(s['re_deg']['success'])} deg (successes); "

@@ -44,6 +44,10 @@ class PolicySpec:
     arrive: float | None = None
     """Neural policy: command zero once its predicted normalised speed is below this (0: off;
     None: the exported policy's own threshold, from its card.json)."""
+    unsure_confidence: float | None = None
+    """Neural policy: hold still once its mean match confidence has stayed below this for
+    ``unsure_steps`` steps (0: off; None: the exported policy's own, from its card.json)."""
+    unsure_steps: int | None = None
     dt: float = 1.0 / 50.0
     device: str = "cpu"
     torch_threads: int = 1
@@ -69,6 +73,9 @@ class PolicySpec:
             extra.append("Kalman")
         if self.neural and self.arrive:
             extra.append(f"arrive {self.arrive:g}")
+        if self.neural and self.unsure_confidence:
+            extra.append(f"unsure below {self.unsure_confidence:g}" +
+                         (f" for {self.unsure_steps}" if self.unsure_steps else ""))
         return base + (f" ({', '.join(extra)})" if extra else "")
 
 
@@ -121,7 +128,8 @@ def build_policy(spec: PolicySpec):
 
         torch.set_num_threads(max(1, spec.torch_threads))
         policy = NeuralPolicy.from_checkpoint(spec.policy, hybrid=spec.hybrid, focal_aware=spec.focal_aware,
-                                              device=spec.device, arrive=spec.arrive)
+                                              device=spec.device, arrive=spec.arrive,
+                                              unsure_confidence=spec.unsure_confidence, unsure_steps=spec.unsure_steps)
     if spec.kalman:
         from .smoothing import KalmanSmoothed
 

@@ -309,6 +309,71 @@ def test_the_policy_takes_quarter_turns_of_the_desired_view_out_exactly():
 
 
 @pytest.mark.usefixtures("shared_cache")
+def test_an_unsure_policy_holds_still_once_its_confidence_has_stayed_low():
+    """``unsure_confidence`` / ``unsure_steps``: with the threshold just above the mean match
+    confidence the pair gives, the policy returns what the ungated one returns for
+    ``unsure_steps - 1`` steps, zero with ``last_failed`` on the next (the network ran) and on
+    every step after it without running the network; reset() starts afresh. With the threshold
+    just below, it is the ungated policy step for step. The loop's Kalman smoothing commands
+    zero on such a step instead of its extrapolation."""
+    from pathlib import Path
+
+    from cnsdata.control.policy import Observation
+    from cnstrain.evaluate.smoothing import KalmanSmoothed
+    from cnstrain.model import load_model
+    from cnstrain.policy import NeuralPolicy
+
+    weights = Path(__file__).resolve().parents[2] / "policies" / "cpu-P-wide1-plane" / "model.safetensors"
+    model = load_model(weights)
+    cur, des, K, T_cur, T_des = rendered_turned_pair([-0.15, 0.1, 0.78])
+    confidences = []
+    forward = model.forward
+
+    def recorded(*a, **k):
+        out = forward(*a, **k)
+        confidences.append(float(out.confidence[0].double().mean()))
+        return out
+
+    model.forward = recorded
+
+    def run(policy, steps=5):
+        obs = Observation(cur, des, K, 0.8, T_cur, T_des)
+        policy.reset(obs)
+        out = []
+        for _ in range(steps):
+            n = len(confidences)
+            v = policy.act(obs)
+            out.append((v, policy.last_failed, len(confidences) - n))
+        return out
+
+    ungated = run(NeuralPolicy(model, hybrid=False, search_every=1))
+    assert not any(f for _, f, _ in ungated)
+    c = confidences[:]
+    low, high = min(c), max(c)
+    assert 0.0 < low <= high < 1.0
+    free = run(NeuralPolicy(model, hybrid=False, search_every=1, unsure_confidence=low * 0.999, unsure_steps=3))
+    for (v, failed, _), (w, _, _) in zip(free, ungated):
+        assert not failed
+        np.testing.assert_array_equal(v, w)
+    gated = NeuralPolicy(model, hybrid=False, search_every=1, unsure_confidence=min(high * 1.001, 0.999), unsure_steps=3)
+    steps = run(gated)
+    for (v, failed, n), (w, _, _) in zip(steps[:2], ungated):
+        assert not failed and n > 0
+        np.testing.assert_array_equal(v, w)
+    assert steps[2][1] and steps[2][2] > 0 and not steps[2][0].any()  # the third doubtful step: ran, zero out
+    assert all(f and n == 0 and not v.any() for v, f, n in steps[3:])  # after it: nothing computed
+    assert gated.unsure
+    gated.reset(None)
+    assert not gated.unsure and not gated.last_failed
+
+    smoothed = KalmanSmoothed(NeuralPolicy(model, hybrid=False, search_every=1,
+                                           unsure_confidence=min(high * 1.001, 0.999), unsure_steps=3))
+    out = run(smoothed)
+    assert [f for _, f, _ in out] == [False, False, True, True, True]
+    assert out[1][0].any() and not any(v.any() for v, _, _ in out[2:])
+
+
+@pytest.mark.usefixtures("shared_cache")
 def test_a_tracking_policy_matches_once_a_step_and_keeps_its_maps_in_the_turned_frame():
     """model.track_align / track_plane: after the first step (the quarter-turn search) every step
     runs one coarse matching, from the similarity fitted to the previous step's matches, and the
