@@ -136,7 +136,7 @@ def chain_entry(chain: str | Path) -> dict:
 
 
 def export_policy(run: str | Path, out: str | Path, results: list[str] = (), half: bool = True, arrive: float = 0.0,
-                  unsure: tuple[float, int] | None = None,
+                  unsure: tuple[float, int, int] | None = None,
                   kalman: tuple[float, float] | None = None, model_settings: list[str] = (), baselines: list[str] = (),
                   about: str = "", limits: list[str] = (), chain: str | Path | None = None) -> Path:
     """Write the run's latest weights (fp16 unless ``half`` is False), its recipe, a card and
@@ -145,7 +145,7 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
     The card also says how the policy is meant to run (:class:`cnstrain.policy.CardSettings`,
     what ``cnstrain eval`` applies unless told otherwise): ``arrive`` (> 0), its arrival
     threshold (``cnstrain val --arrival`` suggests one; also read by
-    :meth:`cnstrain.policy.NeuralPolicy.from_checkpoint`), ``unsure`` (confidence, steps), when
+    :meth:`cnstrain.policy.NeuralPolicy.from_checkpoint`), ``unsure`` (confidence, steps, after), when
     it holds still for want of confident matches, and ``kalman`` (q, r), the loop's Kalman
     smoothing of its command. ``model_settings`` (``KEY=VALUE``) change model config keys
     that leave the weights as they are (:func:`with_model_settings`); the card lists them.
@@ -211,7 +211,7 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
     if arrive:
         card["arrive"] = float(arrive)
     if unsure is not None:
-        card["unsure"] = {"confidence": float(unsure[0]), "steps": int(unsure[1])}
+        card["unsure"] = {"confidence": float(unsure[0]), "steps": int(unsure[1]), "after": int(unsure[2])}
     if kalman is not None:
         card["kalman"] = {"q": float(kalman[0]), "r": float(kalman[1])}
     if model_settings:
@@ -243,6 +243,8 @@ def configure_parser(p) -> None:
                    help="the policy holds still once its mean match confidence has stayed below C for "
                         "--unsure-steps steps (stored in card.json; 0: never)")
     p.add_argument("--unsure-steps", type=int, default=10, metavar="N", help="with --unsure-confidence (default 10)")
+    p.add_argument("--unsure-after", type=int, default=0, metavar="N",
+                   help="with --unsure-confidence: the steps are counted from step N of an episode on (default 0)")
     p.add_argument("--kalman", action="store_true",
                    help="the policy runs with the loop's Kalman smoothing of its command (stored in card.json; "
                         "cnstrain eval applies it unless given --no-kalman)")
@@ -265,11 +267,11 @@ def run(args) -> int:
         raise UserError(f"--arrive must be in [0, 10), got {args.arrive}")
     if not (args.kalman_q > 0 and args.kalman_r > 0):
         raise UserError(f"--kalman-q and --kalman-r must be positive, got {args.kalman_q} and {args.kalman_r}")
-    if not 0.0 <= args.unsure_confidence < 1.0 or args.unsure_steps < 1:
-        raise UserError(f"--unsure-confidence must be in [0, 1) and --unsure-steps at least 1, got "
-                        f"{args.unsure_confidence} and {args.unsure_steps}")
+    if not 0.0 <= args.unsure_confidence < 1.0 or args.unsure_steps < 1 or args.unsure_after < 0:
+        raise UserError(f"--unsure-confidence must be in [0, 1), --unsure-steps at least 1 and --unsure-after at least 0, "
+                        f"got {args.unsure_confidence}, {args.unsure_steps} and {args.unsure_after}")
     kalman = (args.kalman_q, args.kalman_r) if args.kalman else None
-    unsure = (args.unsure_confidence, args.unsure_steps) if args.unsure_confidence else None
+    unsure = (args.unsure_confidence, args.unsure_steps, args.unsure_after) if args.unsure_confidence else None
     out = export_policy(args.run, args.out, args.results, half=not args.fp32, arrive=args.arrive, unsure=unsure,
                         kalman=kalman,
                         model_settings=args.model, baselines=args.baselines, about=args.about, limits=args.limit,

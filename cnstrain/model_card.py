@@ -61,7 +61,8 @@ def _runs_with(card: dict) -> str:
         parts.append(f"arrival threshold {card['arrive']:g}")
     if card.get("unsure"):
         u = card["unsure"]
-        parts.append(f"holds still once its mean match confidence stays below {u['confidence']:g} for {u['steps']} steps")
+        after = f" (from step {u['after']} on)" if u.get("after") else ""
+        parts.append(f"holds still once its mean match confidence stays below {u['confidence']:g} for {u['steps']} steps{after}")
     return "; ".join(parts) or "the network alone (no smoothing, no arrival threshold)"
 
 

@@ -66,9 +66,9 @@ class CardSettings:
     """Arrival threshold on the predicted normalised speed (0: none; ``export --arrive``)."""
     kalman: tuple[float, float] | None = None
     """(q, r) of the loop's Kalman smoothing of the command (None: none; ``export --kalman``)."""
-    unsure: tuple[float, int] | None = None
-    """(confidence, steps) of :class:`NeuralPolicy`'s ``unsure_confidence`` and ``unsure_steps``
-    (None: none; ``export --unsure-confidence``)."""
+    unsure: tuple[float, int, int] | None = None
+    """(confidence, steps, after) of :class:`NeuralPolicy`'s ``unsure_confidence``,
+    ``unsure_steps`` and ``unsure_after`` (None: none; ``export --unsure-confidence``)."""
 
 
 def card_settings(weights: Path) -> CardSettings:
@@ -85,15 +85,15 @@ def card_settings(weights: Path) -> CardSettings:
         k = d.get("kalman")
         kalman = None if k is None else (float(k["q"]), float(k["r"]))
         u = d.get("unsure")
-        unsure = None if u is None else (float(u["confidence"]), u["steps"])
-        if unsure is not None and (isinstance(unsure[1], bool) or not isinstance(unsure[1], int)):
+        unsure = None if u is None else (float(u["confidence"]), u["steps"], u.get("after", 0))
+        if unsure is not None and any(isinstance(n, bool) or not isinstance(n, int) for n in unsure[1:]):
             raise TypeError
     except (ValueError, TypeError, AttributeError, KeyError):
         raise UserError("card.json: not a policy card (bad JSON, arrive, kalman or unsure value)", card) from None
     if (not 0.0 <= arrive < 10.0 or (kalman is not None and not (kalman[0] > 0 and kalman[1] > 0))
-            or (unsure is not None and not (0.0 < unsure[0] < 1.0 and unsure[1] >= 1))):
+            or (unsure is not None and not (0.0 < unsure[0] < 1.0 and unsure[1] >= 1 and unsure[2] >= 0))):
         raise UserError("card.json: arrive must be in [0, 10), kalman's q and r positive, unsure's confidence in "
-                        "(0, 1) and its steps at least 1", card)
+                        "(0, 1), its steps at least 1 and its after at least 0", card)
     return CardSettings(arrive, kalman, unsure)
 
 
@@ -114,17 +114,19 @@ class NeuralPolicy:
     step also starts from the previous step's alignment (one coarse matching instead of two) and
     plane homography (ECC warm-started); the search steps and a step whose turn moved start
     afresh (docs/model.md).
-    ``unsure_confidence``, ``unsure_steps``: know when it does not know. Once the mean
-    dual-softmax confidence of the coarse matching the controller read has stayed below
-    ``unsure_confidence`` for ``unsure_steps`` steps in a row, the policy holds still for the
-    rest of the episode and reports no estimate (``last_failed``), so the loop ends the episode
-    as lost where the camera is, instead of following matches it cannot trust (0: off; the
-    threshold is chosen on tuning episodes, docs/benchmark.md).
+    ``unsure_confidence``, ``unsure_steps``, ``unsure_after``: know when it does not know. Once
+    the mean dual-softmax confidence of the coarse matching the controller read has stayed below
+    ``unsure_confidence`` for ``unsure_steps`` steps in a row, counted from step
+    ``unsure_after`` of the episode on (a wide start matches poorly until its first moves), the
+    policy holds still for the rest of the episode and reports no estimate (``last_failed``), so
+    the loop ends the episode as lost where the camera is, instead of following matches it
+    cannot trust (0: off; chosen on tuning episodes, docs/notebook.md).
     """
 
     def __init__(self, model: CNSNet, hybrid: bool = True, focal_aware: bool = True,
                  device: str | torch.device = "cpu", amp: bool = False, name: str = "cnsv2", arrive: float = 0.0,
-                 search_every: int = 10, unsure_confidence: float = 0.0, unsure_steps: int = 10):
+                 search_every: int = 10, unsure_confidence: float = 0.0, unsure_steps: int = 10,
+                 unsure_after: int = 0):
         self.model = model.to(device).eval()
         self.device = torch.device(device)
         self.hybrid, self.focal_aware, self.amp, self.name = hybrid, focal_aware, amp, name
@@ -134,10 +136,11 @@ class NeuralPolicy:
         if search_every < 1:
             raise ValueError(f"search_every must be >= 1, got {search_every}")
         self.search_every = int(search_every)
-        if not 0.0 <= unsure_confidence < 1.0 or unsure_steps < 1:
-            raise ValueError(f"unsure_confidence must be in [0, 1) and unsure_steps at least 1, got "
-                             f"{unsure_confidence} and {unsure_steps}")
+        if not 0.0 <= unsure_confidence < 1.0 or unsure_steps < 1 or unsure_after < 0:
+            raise ValueError(f"unsure_confidence must be in [0, 1), unsure_steps at least 1 and unsure_after at least 0, "
+                             f"got {unsure_confidence}, {unsure_steps} and {unsure_after}")
         self.unsure_confidence, self.unsure_steps = float(unsure_confidence), int(unsure_steps)
+        self.unsure_after = int(unsure_after)
         self._doubtful = 0  # steps in a row with the mean confidence below unsure_confidence
         self.last_failed = False  # the last step held still: the policy does not trust its estimate
         self._turns: torch.Tensor | None = None  # the quarter turn the next step starts from
@@ -165,10 +168,10 @@ class NeuralPolicy:
         card = card_settings(path)
         if kwargs.get("arrive") is None:
             kwargs["arrive"] = card.arrive
-        if kwargs.get("unsure_confidence") is None:
-            kwargs["unsure_confidence"], kwargs["unsure_steps"] = card.unsure or (0.0, 10)
-        elif kwargs.get("unsure_steps") is None:
-            kwargs["unsure_steps"] = card.unsure[1] if card.unsure else 10
+        own = dict(zip(("unsure_confidence", "unsure_steps", "unsure_after"), card.unsure or (0.0, 10, 0)))
+        for key, value in own.items():  # the card's, where not given
+            if kwargs.get(key) is None:
+                kwargs[key] = value
         return cls(load_model(path, kwargs.get("device", "cpu")), **kwargs)
 
     def _tensor(self, rgb: np.ndarray) -> torch.Tensor:
@@ -233,7 +236,8 @@ class NeuralPolicy:
         v_real = denormalize_velocity(v_norm, obs.K, obs.d_star, K_canonical=K_can, focal_aware=self.focal_aware)
 
         conf = out.confidence[0].double().cpu().numpy()
-        self._doubtful = self._doubtful + 1 if float(conf.mean()) < self.unsure_confidence else 0
+        counted = self._step > self.unsure_after  # self._step: this step's number plus one
+        self._doubtful = self._doubtful + 1 if counted and float(conf.mean()) < self.unsure_confidence else 0
         xg_c, xg_d = gravity_centres(self._matching_rows(out), conf, xy, xy_des)
         n16 = out.grid[0] * out.grid[1]
         hybrid = self.hybrid and use_hybrid(xg_c, xg_d, n16)

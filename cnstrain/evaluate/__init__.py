@@ -54,6 +54,8 @@ def configure_parser(p) -> None:
                         "from its card.json, else off)")
     p.add_argument("--unsure-steps", type=int, default=None, metavar="N",
                    help="steps in a row for --unsure-confidence (default: the card's, else 10)")
+    p.add_argument("--unsure-after", type=int, default=None, metavar="N",
+                   help="--unsure-confidence counts steps from step N of an episode on (default: the card's, else 0)")
     p.add_argument("--kalman", action=argparse.BooleanOptionalAction, default=None,
                    help="smooth the commanded velocity with a Kalman filter (--no-kalman: do not; default: as the "
                         "exported policy's card.json says, else off)")
@@ -92,11 +94,9 @@ def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path 
         card = card_settings(Path(spec.policy))  # how the exported policy is meant to run
         if spec.arrive is None:  # its own threshold (0 without a card)
             opts["arrive"] = card.arrive
-        if spec.unsure_confidence is None:
-            opts["unsure_confidence"], card_steps = card.unsure or (0.0, 10)
-            opts.setdefault("unsure_steps", card_steps)
-        elif spec.unsure_steps is None:
-            opts["unsure_steps"] = card.unsure[1] if card.unsure else 10
+        own = dict(zip(("unsure_confidence", "unsure_steps", "unsure_after"), card.unsure or (0.0, 10, 0)))
+        for key, value in own.items():  # the card's, where not given
+            opts.setdefault(key, value)
         if opts.get("kalman") is None and card.kalman is not None:
             opts["kalman"] = True
         if opts.get("kalman") and card.kalman is not None:
@@ -116,7 +116,8 @@ def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path 
     if spec.neural and spec.arrive:
         options_out["arrive"] = spec.arrive
     if spec.neural and spec.unsure_confidence:
-        options_out.update(unsure_confidence=spec.unsure_confidence, unsure_steps=spec.unsure_steps)
+        options_out.update(unsure_confidence=spec.unsure_confidence, unsure_steps=spec.unsure_steps,
+                           unsure_after=spec.unsure_after)
     if spec.kalman:
         options_out.update(kalman_q=spec.kalman_q, kalman_r=spec.kalman_r)
     res = build_results(label or spec.label(), spec.policy, b, results, options_out, loop)
@@ -159,6 +160,8 @@ def run(args) -> int:
         raise UserError(f"--unsure-confidence must be in [0, 1), got {args.unsure_confidence}")
     if args.unsure_steps is not None and args.unsure_steps < 1:
         raise UserError(f"--unsure-steps must be at least 1, got {args.unsure_steps}")
+    if args.unsure_after is not None and args.unsure_after < 0:
+        raise UserError(f"--unsure-after must be at least 0, got {args.unsure_after}")
     for name in ("kalman_q", "kalman_r"):
         if getattr(args, name) is not None and not getattr(args, name) > 0:
             raise UserError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
@@ -169,7 +172,8 @@ def run(args) -> int:
                           progress=not args.no_progress, label=args.label, max_steps=args.max_steps, hybrid=not args.no_hybrid,
                           focal_aware=not args.focal_unaware, kalman=args.kalman, kalman_q=args.kalman_q,
                           kalman_r=args.kalman_r, device=args.device, arrive=args.arrive,
-                          unsure_confidence=args.unsure_confidence, unsure_steps=args.unsure_steps)
+                          unsure_confidence=args.unsure_confidence, unsure_steps=args.unsure_steps,
+                          unsure_after=args.unsure_after)
     s = res["summary"]
     print(f"cnstrain eval: {res['label']} on {res['bench']['name']}: SR {sr_text(s)}, "
           f"TE {pm(s['te_mm']['success'])} mm, RE {pm(s['re_deg']['success'])} deg (successes); "

@@ -48,6 +48,8 @@ class PolicySpec:
     """Neural policy: hold still once its mean match confidence has stayed below this for
     ``unsure_steps`` steps (0: off; None: the exported policy's own, from its card.json)."""
     unsure_steps: int | None = None
+    unsure_after: int | None = None
+    """The first steps of an episode not counted for ``unsure_confidence``."""
     dt: float = 1.0 / 50.0
     device: str = "cpu"
     torch_threads: int = 1
@@ -75,7 +77,8 @@ class PolicySpec:
             extra.append(f"arrive {self.arrive:g}")
         if self.neural and self.unsure_confidence:
             extra.append(f"unsure below {self.unsure_confidence:g}" +
-                         (f" for {self.unsure_steps}" if self.unsure_steps else ""))
+                         (f" for {self.unsure_steps}" if self.unsure_steps else "") +
+                         (f" after {self.unsure_after}" if self.unsure_after else ""))
         return base + (f" ({', '.join(extra)})" if extra else "")
 
 
@@ -129,7 +132,8 @@ def build_policy(spec: PolicySpec):
         torch.set_num_threads(max(1, spec.torch_threads))
         policy = NeuralPolicy.from_checkpoint(spec.policy, hybrid=spec.hybrid, focal_aware=spec.focal_aware,
                                               device=spec.device, arrive=spec.arrive,
-                                              unsure_confidence=spec.unsure_confidence, unsure_steps=spec.unsure_steps)
+                                              unsure_confidence=spec.unsure_confidence, unsure_steps=spec.unsure_steps,
+                                              unsure_after=spec.unsure_after)
     if spec.kalman:
         from .smoothing import KalmanSmoothed
 

@@ -126,14 +126,17 @@ def test_an_exported_policys_card_settings_apply_unless_overridden(tmp_path, cap
     mine = evaluate_policy(str(d), bench, None, workers=1, plots=False, kalman_r=0.5)
     assert (mine["options"]["kalman_q"], mine["options"]["kalman_r"]) == (2.0, 0.5)
     (d / "card.json").write_text(json.dumps({"kalman": {"q": 2.0, "r": 0.01}, "unsure": {"confidence": 0.2, "steps": 7}}))
-    assert card_settings(d / "model.safetensors") == CardSettings(0.0, (2.0, 0.01), (0.2, 7))
+    assert card_settings(d / "model.safetensors") == CardSettings(0.0, (2.0, 0.01), (0.2, 7, 0))
     gated = evaluate_policy(str(d), bench, None, workers=1, plots=False)
     assert gated["label"] == "cnsv2 policy (Kalman, unsure below 0.2 for 7)"
     assert (gated["options"]["unsure_confidence"], gated["options"]["unsure_steps"]) == (0.2, 7)
     assert "unsure_confidence" not in evaluate_policy(str(d), bench, None, workers=1, plots=False,
                                                       unsure_confidence=0.0)["options"]
-    mine = evaluate_policy(str(d), bench, None, workers=1, plots=False, unsure_confidence=0.3)
-    assert (mine["options"]["unsure_confidence"], mine["options"]["unsure_steps"]) == (0.3, 7)  # the card's steps
+    mine = evaluate_policy(str(d), bench, None, workers=1, plots=False, unsure_confidence=0.3, unsure_after=20)
+    assert mine["label"] == "cnsv2 policy (Kalman, unsure below 0.3 for 7 after 20)"
+    assert [mine["options"][f"unsure_{k}"] for k in ("confidence", "steps", "after")] == [0.3, 7, 20]  # the card's steps
+    (d / "card.json").write_text(json.dumps({"unsure": {"confidence": 0.2, "steps": 7, "after": 30}}))
+    assert card_settings(d / "model.safetensors") == CardSettings(unsure=(0.2, 7, 30))
     m = write_manifest(bench, tmp_path / "t-card.json")
     (d / "card.json").write_text(json.dumps({"kalman": {"q": -1, "r": 0.01}}))
     assert main(["eval", "--policy", str(d), "--bench", str(m), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
@@ -143,7 +146,9 @@ def test_an_exported_policys_card_settings_apply_unless_overridden(tmp_path, cap
     assert main(["eval", "--policy", str(d), "--bench", str(m), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
     assert main(["eval", "--policy", str(d), "--bench", str(m), "--out", str(tmp_path / "o"), "--kalman-q", "0"]) == 2
     assert main(["eval", "--policy", str(d), "--bench", str(m), "--out", str(tmp_path / "o"), "--unsure-steps", "0"]) == 2
+    assert main(["eval", "--policy", str(d), "--bench", str(m), "--out", str(tmp_path / "o"), "--unsure-after", "-1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
+    assert "--unsure-after must be at least 0" in err.pop()
     assert len(err) == 5 and str(d / "card.json") in err[0] and "kalman" in err[0]
     assert str(d / "card.json") in err[1] and "unsure" in err[1]
     assert str(d / "card.json") in err[2] and "unsure's confidence in (0, 1)" in err[2]

@@ -365,6 +365,11 @@ def test_an_unsure_policy_holds_still_once_its_confidence_has_stayed_low():
     assert gated.unsure
     gated.reset(None)
     assert not gated.unsure and not gated.last_failed
+    late = run(NeuralPolicy(model, hybrid=False, search_every=1, unsure_confidence=min(high * 1.001, 0.999),
+                            unsure_steps=2, unsure_after=2))  # steps 2 and 3 are counted: zero from step 3 on
+    assert [f for _, f, _ in late] == [False, False, False, True, True]
+    for (v, _, _), (w, _, _) in zip(late[:3], ungated):
+        np.testing.assert_array_equal(v, w)
 
     smoothed = KalmanSmoothed(NeuralPolicy(model, hybrid=False, search_every=1,
                                            unsure_confidence=min(high * 1.001, 0.999), unsure_steps=3))
