@@ -70,6 +70,10 @@ class CardSettings:
     """(confidence, steps, after) of :class:`NeuralPolicy`'s ``unsure_confidence``,
     ``unsure_steps`` and ``unsure_after`` (None: none; ``export --unsure-confidence``)."""
 
+    def unsure_options(self) -> dict:
+        """The card's ``unsure`` as :class:`NeuralPolicy` keyword arguments (the gate off without one)."""
+        return dict(zip(("unsure_confidence", "unsure_steps", "unsure_after"), self.unsure or (0.0, 10, 0)))
+
 
 def card_settings(weights: Path) -> CardSettings:
     """The settings in the ``card.json`` beside ``weights`` (the defaults without a card);
@@ -168,8 +172,7 @@ class NeuralPolicy:
         card = card_settings(path)
         if kwargs.get("arrive") is None:
             kwargs["arrive"] = card.arrive
-        own = dict(zip(("unsure_confidence", "unsure_steps", "unsure_after"), card.unsure or (0.0, 10, 0)))
-        for key, value in own.items():  # the card's, where not given
+        for key, value in card.unsure_options().items():  # the card's, where not given
             if kwargs.get(key) is None:
                 kwargs[key] = value
         return cls(load_model(path, kwargs.get("device", "cpu")), **kwargs)

@@ -94,8 +94,7 @@ def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path 
         card = card_settings(Path(spec.policy))  # how the exported policy is meant to run
         if spec.arrive is None:  # its own threshold (0 without a card)
             opts["arrive"] = card.arrive
-        own = dict(zip(("unsure_confidence", "unsure_steps", "unsure_after"), card.unsure or (0.0, 10, 0)))
-        for key, value in own.items():  # the card's, where not given
+        for key, value in card.unsure_options().items():  # the card's, where not given
             opts.setdefault(key, value)
         if opts.get("kalman") is None and card.kalman is not None:
             opts["kalman"] = True
