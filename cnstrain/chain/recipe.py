@@ -94,6 +94,10 @@ class ExportStep:
     kalman: bool = False
     kalman_q: float = 1.0
     kalman_r: float = 1e-3
+    unsure_confidence: float = 0.0
+    """``--unsure-confidence``: the card's gate on the match confidence (0: none)."""
+    unsure_steps: int = 10
+    unsure_after: int = 0
     model: tuple[str, ...] = ()
     """``--model KEY=VALUE`` settings of how the network runs."""
     about: str = ""

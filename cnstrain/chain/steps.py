@@ -165,6 +165,9 @@ def _export(s: ExportStep, at: _Where) -> dict:
     argv += ["--kalman"] if s.kalman else []
     argv += ["--kalman-q", repr(s.kalman_q)] if s.kalman and s.kalman_q != 1.0 else []
     argv += ["--kalman-r", repr(s.kalman_r)] if s.kalman and s.kalman_r != 1e-3 else []
+    if s.unsure_confidence:
+        argv += ["--unsure-confidence", repr(s.unsure_confidence), "--unsure-steps", str(s.unsure_steps),
+                 "--unsure-after", str(s.unsure_after)]
     argv += [a for m in s.model for a in ("--model", m)]
     argv += ["--about", s.about] if s.about else []
     argv += [a for lim in s.limits for a in ("--limit", lim)]
