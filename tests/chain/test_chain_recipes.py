@@ -151,3 +151,20 @@ def test_a_second_run_of_a_running_chain_is_refused(clean_clone, capsys):
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "another cnstrain chain is running this chain" in err
     assert not (state / "steps").exists()
+
+
+def test_an_export_step_stores_the_gate_it_is_given(clean_clone):
+    """``unsure_confidence`` / ``unsure_steps`` / ``unsure_after`` of an export step reach the
+    card (``cnstrain export --unsure-*``), and the policy built from the folder runs with them."""
+    from cnstrain.policy import NeuralPolicy
+
+    path = clean_clone / "gated.toml"
+    path.write_text('[[steps]]\nexport = "policies/cpu-P-wide1-plane"\nout = "runs/gated"\nkalman = true\n'
+                    'unsure_confidence = 0.25\nunsure_steps = 4\nunsure_after = 12\n')
+    assert main(["chain", str(path)]) == 0
+    card = json.loads((clean_clone / "runs/gated/card.json").read_text())
+    assert card["unsure"] == {"confidence": 0.25, "steps": 4, "after": 12} and card["kalman"] == {"q": 1.0, "r": 0.001}
+    policy = NeuralPolicy.from_checkpoint(clean_clone / "runs/gated")
+    assert (policy.unsure_confidence, policy.unsure_steps, policy.unsure_after) == (0.25, 4, 12)
+    shipped = (ROOT / "policies/cpu-P-wide1-plane/model.safetensors").read_bytes()
+    assert (clean_clone / "runs/gated/model.safetensors").read_bytes() == shipped  # the same weights, byte for byte
