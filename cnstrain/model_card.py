@@ -22,13 +22,23 @@ def _results(card: dict) -> list[str]:
     head = ["set", *[f"this policy ({lab})" if len(own_label) > 1 else "this policy" for lab in own_label], *labels]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for s in sets:
-        cells = [result_cell(next((e for e in own if e["bench"] == s and e["label"] == lab), None)) for lab in own_label]
-        cells += [result_cell(next((e for e in base if e["bench"] == s and e["label"] == lab), None)) for lab in labels]
+        cells = [_cell(next((e for e in own if e["bench"] == s and e["label"] == lab), None)) for lab in own_label]
+        cells += [_cell(next((e for e in base if e["bench"] == s and e["label"] == lab), None)) for lab in labels]
         lines.append(f"| `{s}` | " + " | ".join(cells) + " |")
     sources = sorted({e["source"] for e in own + base if e.get("source")})
+    below = any("below_ground" in e for e in own + base)
     lines += ["", "SR, then TE and RE as the mean over the successful episodes (docs/benchmark.md defines the sets "
-              "and the metrics)" + (f"; from {', '.join(f'`{s}`' for s in sources)}." if sources else ".")]
+              "and the metrics)" + ("; \"below\": the episodes that ended with the camera below the ground plane, where "
+                                    "the run counted them" if below else "")
+              + (f"; from {', '.join(f'`{s}`' for s in sources)}." if sources else ".")]
     return lines
+
+
+def _cell(entry: dict | None) -> str:
+    """A closed-loop cell with the episodes that ended below the ground, where counted."""
+    if entry is None or "below_ground" not in entry:
+        return result_cell(entry)
+    return f"{result_cell(entry)}; {entry['below_ground']} below"
 
 
 def _data(card: dict) -> list[str]:

@@ -191,10 +191,14 @@ def read_results(d: str | Path) -> dict:
 
 def summary_entry(res: dict) -> dict:
     """A results.json in brief (a policy card's closed-loop row): set, label, successes of
-    episodes, TE and RE over the successes."""
+    episodes, TE and RE over the successes, and the episodes that ended below the ground
+    (where the results count them)."""
     s = res["summary"]
-    return {"bench": res["bench"]["name"], "label": res["label"], "successes": s["successes"],
-            "episodes": s["episodes"], "te_mm_success": s["te_mm"]["success"], "re_deg_success": s["re_deg"]["success"]}
+    entry = {"bench": res["bench"]["name"], "label": res["label"], "successes": s["successes"],
+             "episodes": s["episodes"], "te_mm_success": s["te_mm"]["success"], "re_deg_success": s["re_deg"]["success"]}
+    if "below_ground" in s:
+        entry["below_ground"] = int(s["below_ground"])
+    return entry
 
 
 def _num(x: float) -> str:

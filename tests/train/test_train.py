@@ -431,7 +431,9 @@ def test_export_writes_the_model_card_from_the_card(dataset, tmp_path, monkeypat
                         chain="recipes/chains/tiny.toml")
     readme = (out / "README.md").read_text()
     te, re = mine["te_mm"]["success"]["mean"], mine["re_deg"]["success"]["mean"]
-    assert f"| `t-card` | {mine['successes']}/2, {te:.2f} mm, {re:.2f} deg | {mine['successes']}/2, " in readme
+    cell = f"{mine['successes']}/2, {te:.2f} mm, {re:.2f} deg; {mine['below_ground']} below"  # the oracle never dives
+    assert mine["below_ground"] == 0 and f"| `t-card` | {cell} | {cell} |" in readme
+    assert '"below": the episodes that ended with the camera below the ground plane' in readme
     assert "| set | this policy | pbvs-oracle |" in readme
     assert "A policy for this test." in readme and "- Fails everywhere.\n- Slow." in readme
     assert "`cnstrain chain recipes/chains/tiny.toml`" in readme and "- `recipes/train/tiny-P-round2.toml`" in readme
