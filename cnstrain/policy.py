@@ -147,6 +147,7 @@ class NeuralPolicy:
         self.unsure_after = int(unsure_after)
         self._doubtful = 0  # steps in a row with the mean confidence below unsure_confidence
         self.last_failed = False  # the last step held still: the policy does not trust its estimate
+        self.last_confidence: float | None = None  # the last step's mean coarse-match confidence (None: no forward)
         self._turns: torch.Tensor | None = None  # the quarter turn the next step starts from
         self._start: torch.Tensor | None = None  # its alignment map (model.track_align)
         self._plane: torch.Tensor | None = None  # its plane homography (model.track_plane)
@@ -190,7 +191,7 @@ class NeuralPolicy:
         network), so one policy object serves any sequence of episodes."""
         self.last = None
         self._turns, self._start, self._plane, self._goal, self._step = None, None, None, None, 0
-        self._doubtful, self.last_failed = 0, False
+        self._doubtful, self.last_failed, self.last_confidence = 0, False, None
 
     def _autocast(self):
         if self.amp:
@@ -216,7 +217,7 @@ class NeuralPolicy:
 
     def act(self, obs: Observation) -> np.ndarray:
         if self.unsure:  # it stays so for the episode: nothing to compute
-            self.last_failed = True
+            self.last_failed, self.last_confidence = True, None
             return np.zeros(6)
         cur, des = self._tensor(obs.current_rgb), self._tensor(obs.desired_rgb)
         match_xy = self._true_matches(obs) if self.needs_depth else None
@@ -239,8 +240,9 @@ class NeuralPolicy:
         v_real = denormalize_velocity(v_norm, obs.K, obs.d_star, K_canonical=K_can, focal_aware=self.focal_aware)
 
         conf = out.confidence[0].double().cpu().numpy()
+        self.last_confidence = float(conf.mean())
         counted = self._step > self.unsure_after  # self._step: this step's number plus one
-        self._doubtful = self._doubtful + 1 if counted and float(conf.mean()) < self.unsure_confidence else 0
+        self._doubtful = self._doubtful + 1 if counted and self.last_confidence < self.unsure_confidence else 0
         xg_c, xg_d = gravity_centres(self._matching_rows(out), conf, xy, xy_des)
         n16 = out.grid[0] * out.grid[1]
         hybrid = self.hybrid and use_hybrid(xg_c, xg_d, n16)

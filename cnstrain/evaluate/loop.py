@@ -86,6 +86,10 @@ class EpisodeResult:
     expert: np.ndarray = field(default=None, repr=False)
     """[steps, 6] what PBVS on the true pose would have commanded at each step (gain 1): the
     label the policy is trained towards, for per-step diagnostics."""
+    confidence: np.ndarray = field(default=None, repr=False)
+    """[steps] the policy's own confidence in each step's estimate, where it reports one
+    (``last_confidence``: a neural policy's mean coarse-match confidence), NaN elsewhere: what
+    a gate such as ``--unsure-confidence`` reads, so such a rule can be replayed offline."""
 
     @property
     def path_ratio(self) -> float:
@@ -152,7 +156,7 @@ def run_episode(policy, episode: Episode, renderer, loop: LoopConfig, catalogs: 
                            current_depth=cur.depth)
     policy.reset(obs)
 
-    positions, errors, velocities, expert = [T[:3, 3].copy()], [], [], []
+    positions, errors, velocities, expert, confidence = [T[:3, 3].copy()], [], [], [], []
     te, re = pose_errors(T_des, T)
     errors.append((te * 1e3, re))
     initial = (te * 1e3, re)
@@ -173,6 +177,8 @@ def run_episode(policy, episode: Episode, renderer, loop: LoopConfig, catalogs: 
         lost = lost + 1 if no_estimate else 0
         velocities.append(v)
         expert.append(pbvs_velocity(relative_pose(T_des, T)))
+        c = getattr(policy, "last_confidence", None)
+        confidence.append(np.nan if c is None else float(c))
         # A policy without an estimate (zero velocity) has not converged.
         calm = calm + 1 if (not no_estimate and unit_speed(v, d_star) < loop.stop_velocity) else 0
         if calm >= loop.stop_patience:
@@ -201,4 +207,4 @@ def run_episode(policy, episode: Episode, renderer, loop: LoopConfig, catalogs: 
     return EpisodeResult(episode.index, spec.scene_id, d_star, ok, reason, len(velocities), float(te_mm),
                          float(re_deg), float(initial[0]), float(initial[1]), act_s, failed,
                          unseen, np.array(positions), np.array(errors), np.array(velocities).reshape(-1, 6),
-                         np.array(expert).reshape(-1, 6))
+                         np.array(expert).reshape(-1, 6), np.array(confidence, dtype=np.float64))

@@ -168,7 +168,7 @@ def write_outputs(out_dir: str | Path, res: dict, results: list[EpisodeResult], 
     (out / "results.json").write_text(json.dumps(res, indent=1) + "\n")
     (out / "results.md").write_text(results_markdown(res))
     np.savez_compressed(out / "trajectories.npz", **{
-        f"ep{r.index:04d}_{k}": getattr(r, k) for r in results for k in ("positions", "errors", "velocities", "expert")})
+        f"ep{r.index:04d}_{k}": getattr(r, k) for r in results for k in ("positions", "errors", "velocities", "expert", "confidence")})
     if plots:
         plot_trajectories(results, bench, out / "trajectories-3d.png")
         plot_errors(results, bench.recipe.loop.dt, out / "errors.png")

@@ -31,6 +31,10 @@ class KalmanSmoothed:
     def last_failed(self) -> bool:
         return bool(getattr(self.policy, "last_failed", False))
 
+    @property
+    def last_confidence(self) -> float | None:
+        return getattr(self.policy, "last_confidence", None)
+
     def _new_filter(self, z: np.ndarray) -> KalmanFilter:
         kf = KalmanFilter(dim_x=12, dim_z=6)
         F1 = np.array([[1.0, self.dt], [0.0, 1.0]])

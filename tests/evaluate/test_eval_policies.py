@@ -179,3 +179,34 @@ def test_kalman_commands_zero_without_an_estimate_and_starts_afresh_after():
     assert np.abs(out[19] - a).max() < 1e-6
     assert all(np.array_equal(v, np.zeros(6)) for v in out[20:23])
     np.testing.assert_array_equal(out[23], b)
+
+
+def test_a_confidence_gate_replays_offline_from_the_recorded_confidence():
+    """The loop records the policy's per-step confidence (``EpisodeResult.confidence``; NaN for
+    a policy that reports none), and the gate reads exactly that: a threshold chosen from the
+    ungated run's record fires the gated run on the predicted step, the two runs agree bit for
+    bit until then, and the episode ends lost ``lost_patience`` steps later with no confidence
+    recorded once the network no longer runs. So a gate can be tuned on eval folders alone."""
+    from pathlib import Path
+
+    from cnstrain.policy import NeuralPolicy
+
+    weights = Path(__file__).resolve().parents[2] / "policies" / "cpu-P-wide1-plane" / "model.safetensors"
+    ep = _bench(1.0, 1.0, n=1, size=128, seed=5).episodes[0]
+    loop = LoopConfig(max_steps=8, lost_patience=3)
+    with Renderer(128, 128) as r:
+        free = run_episode(NeuralPolicy.from_checkpoint(weights), ep, r, loop)
+        c = free.confidence
+        assert c.shape == (free.steps,) == (8,) and np.all((c > 0) & (c < 1))
+        m, after = 2, 3  # steps 3 and 4 counted first: the gate fires on step 4 (0-based) if both are below C
+        C = float(max(c[after], c[after + 1])) * 1.0001
+        fire = next(i for i in range(after + m - 1, len(c)) if np.all(c[i - m + 1:i + 1] < C))
+        gated = run_episode(NeuralPolicy.from_checkpoint(weights, unsure_confidence=C, unsure_steps=m,
+                                                         unsure_after=after), ep, r, loop)
+        oracle = run_episode(CanonicalOracle(), ep, r, loop)
+    assert fire == after + m - 1 == 4
+    np.testing.assert_array_equal(gated.velocities[:fire], free.velocities[:fire])
+    np.testing.assert_array_equal(gated.confidence[:fire + 1], c[:fire + 1])
+    assert not gated.velocities[fire:].any() and np.isnan(gated.confidence[fire + 1:]).all()
+    assert gated.stop_reason == "lost" and gated.steps == fire + loop.lost_patience
+    assert np.isnan(oracle.confidence).all() and len(oracle.confidence) == oracle.steps
