@@ -84,6 +84,11 @@ def test_the_shipped_chain_prints_its_commands_on_a_clean_clone(clean_clone, cap
     assert "--model refine_lk=true --model refine_plane=true" in predecessor
     assert commands[-1].startswith("cnstrain export runs/cpu-P-wide1 --out policies/cpu-P-wide1-plane")
     assert "--model refine_lk=true --model refine_plane=true --model turn_select=aligned" in commands[-1]
+    gate = "--unsure-confidence 0.165 --unsure-steps 10 --unsure-after 30"  # as the shipped card's gate
+    card = json.loads((ROOT / "policies/cpu-P-wide1-plane/card.json").read_text())
+    assert gate == "--unsure-confidence {confidence!r} --unsure-steps {steps} --unsure-after {after}".format(**card["unsure"])
+    evaluated = next(c for c in commands if "--out runs/export/cpu-P-wide1-plane " in c)
+    assert gate in commands[-1] and gate in evaluated
     wide = [c for c in commands if c.startswith("cnstrain eval --policy runs/export/cpu-P-wide1-plane ")]
     assert len(wide) == 11  # every benchmark set
     assert sum(c.startswith("cnstrain eval ") for c in commands) == 9 + 11 + 8
