@@ -31,7 +31,7 @@ step "5/6 closed loop: cnstrain eval on 4 episodes of $BENCH (the demo policy, t
 
 SHIPPED=policies/cpu-P-wide1-plane
 NEAR=manifests/benchmarks/sim-v1-near.json
-step "6/6 the shipped policy (with the quarter-turn search, the polishes and the Kalman smoothing its card holds): cnstrain eval --policy $SHIPPED on 10 episodes of $NEAR, then the PBVS oracle"
+step "6/6 the shipped policy (with the quarter-turn search, the polishes, the Kalman smoothing and the confidence gate its card holds): cnstrain eval --policy $SHIPPED on 10 episodes of $NEAR, then the PBVS oracle"
 "$BIN/cnstrain" eval --policy "$SHIPPED" --bench "$NEAR" --episodes 10 --out "$DEMO/eval/shipped-near" --no-progress --label shipped
 "$BIN/cnstrain" eval --policy pbvs-oracle --bench "$NEAR" --episodes 10 --out "$DEMO/eval/pbvs-oracle-near" --no-progress
 "$BIN/python" - "$DEMO/eval/shipped-near" "$DEMO/eval/pbvs-oracle-near" <<'PY'

@@ -195,7 +195,7 @@ def test_a_confidence_gate_replays_offline_from_the_recorded_confidence():
     ep = _bench(1.0, 1.0, n=1, size=128, seed=5).episodes[0]
     loop = LoopConfig(max_steps=8, lost_patience=3)
     with Renderer(128, 128) as r:
-        free = run_episode(NeuralPolicy.from_checkpoint(weights), ep, r, loop)
+        free = run_episode(NeuralPolicy.from_checkpoint(weights, unsure_confidence=0.0), ep, r, loop)  # no gate
         c = free.confidence
         assert c.shape == (free.steps,) == (8,) and np.all((c > 0) & (c < 1))
         m, after = 2, 3  # steps 3 and 4 counted first: the gate fires on step 4 (0-based) if both are below C
