@@ -273,7 +273,7 @@ def run(args) -> int:
     kalman = (args.kalman_q, args.kalman_r) if args.kalman else None
     unsure = (args.unsure_confidence, args.unsure_steps, args.unsure_after) if args.unsure_confidence else None
     out = export_policy(args.run, args.out, args.results, half=not args.fp32, arrive=args.arrive, unsure=unsure,
-                        kalman=kalman, model_settings=args.model, baselines=args.baselines, about=args.about, limits=args.limit,
-                        chain=args.chain)
+                        kalman=kalman, model_settings=args.model, baselines=args.baselines, about=args.about,
+                        limits=args.limit, chain=args.chain)
     print(f"cnstrain export: wrote {out}/model.safetensors, recipe.json, card.json and README.md")
     return 0

@@ -28,8 +28,9 @@ def _results(card: dict) -> list[str]:
     sources = sorted({e["source"] for e in own + base if e.get("source")})
     below = any("below_ground" in e for e in own + base)
     lines += ["", "SR, then TE and RE as the mean over the successful episodes (docs/benchmark.md defines the sets "
-              "and the metrics)" + ("; \"below\": the episodes that ended with the camera below the ground plane, where "
-                                    "the run counted them" if below else "")
+              "and the metrics)"
+              + ("; \"below\": the episodes that ended with the camera below the ground plane, where the run "
+                 "counted them" if below else "")
               + (f"; from {', '.join(f'`{s}`' for s in sources)}." if sources else ".")]
     return lines
 

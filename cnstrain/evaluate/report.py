@@ -167,8 +167,8 @@ def write_outputs(out_dir: str | Path, res: dict, results: list[EpisodeResult], 
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(res, indent=1) + "\n")
     (out / "results.md").write_text(results_markdown(res))
-    np.savez_compressed(out / "trajectories.npz", **{
-        f"ep{r.index:04d}_{k}": getattr(r, k) for r in results for k in ("positions", "errors", "velocities", "expert", "confidence")})
+    keys = ("positions", "errors", "velocities", "expert", "confidence")
+    np.savez_compressed(out / "trajectories.npz", **{f"ep{r.index:04d}_{k}": getattr(r, k) for r in results for k in keys})
     if plots:
         plot_trajectories(results, bench, out / "trajectories-3d.png")
         plot_errors(results, bench.recipe.loop.dt, out / "errors.png")
@@ -194,8 +194,8 @@ def summary_entry(res: dict) -> dict:
     episodes, TE and RE over the successes, and the episodes that ended below the ground
     (where the results count them)."""
     s = res["summary"]
-    entry = {"bench": res["bench"]["name"], "label": res["label"], "successes": s["successes"],
-             "episodes": s["episodes"], "te_mm_success": s["te_mm"]["success"], "re_deg_success": s["re_deg"]["success"]}
+    entry = {"bench": res["bench"]["name"], "label": res["label"], "successes": s["successes"], "episodes": s["episodes"],
+             "te_mm_success": s["te_mm"]["success"], "re_deg_success": s["re_deg"]["success"]}
     if "below_ground" in s:
         entry["below_ground"] = int(s["below_ground"])
     return entry

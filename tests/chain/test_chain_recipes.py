@@ -86,7 +86,8 @@ def test_the_shipped_chain_prints_its_commands_on_a_clean_clone(clean_clone, cap
     assert "--model refine_lk=true --model refine_plane=true --model turn_select=aligned" in commands[-1]
     gate = "--unsure-confidence 0.165 --unsure-steps 10 --unsure-after 30"  # as the shipped card's gate
     card = json.loads((ROOT / "policies/cpu-P-wide1-plane/card.json").read_text())
-    assert gate == "--unsure-confidence {confidence!r} --unsure-steps {steps} --unsure-after {after}".format(**card["unsure"])
+    u = card["unsure"]
+    assert gate == f"--unsure-confidence {u['confidence']!r} --unsure-steps {u['steps']} --unsure-after {u['after']}"
     evaluated = next(c for c in commands if "--out runs/export/cpu-P-wide1-plane " in c)
     assert gate in commands[-1] and gate in evaluated
     wide = [c for c in commands if c.startswith("cnstrain eval --policy runs/export/cpu-P-wide1-plane ")]
