@@ -24,12 +24,36 @@ class MatchingTransformer(nn.Module):
         self.heads, self.rope_theta = heads, rope_theta
         self.layers = nn.ModuleList([Block(width, heads, mlp_ratio) for _ in self.kinds])
 
-    def forward(self, f_cur: torch.Tensor, f_des: torch.Tensor, grid: tuple[int, int]):
-        """f_cur, f_des [B, N, C] (same grid (H16, W16)) -> the same, made distinctive."""
+    @property
+    def lead(self) -> int:
+        """How many self layers come before the first cross layer: they see one image alone."""
+        return next((i for i, kind in enumerate(self.kinds) if kind != "self"), len(self.kinds))
+
+    def own(self, f: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+        """Features [M, N, C] of single images through the leading self layers (:attr:`lead`),
+        which do not read the other image of a pair: a closed loop computes them once for a
+        goal image, and once a step for a current image it matches twice, and hands them to
+        :meth:`forward` (``cur_own`` / ``des_own``). Row for row what :meth:`forward` computes
+        for them inside a batch of pairs."""
+        angles = grid_rotations(*grid, f.shape[-1] // self.heads, self.rope_theta, f.device)
+        for layer in self.layers[:self.lead]:
+            f = layer(f, angles)
+        return f
+
+    def forward(self, f_cur: torch.Tensor, f_des: torch.Tensor, grid: tuple[int, int], cur_own: bool = False,
+                des_own: bool = False):
+        """f_cur, f_des [B, N, C] (same grid (H16, W16)) -> the same, made distinctive;
+        ``cur_own`` / ``des_own``: that side is given through the leading self layers already
+        (:meth:`own`), so only the layers from the first cross layer on run on it."""
         B = f_cur.shape[0]
         angles = grid_rotations(*grid, f_cur.shape[-1] // self.heads, self.rope_theta, f_cur.device)
+        start = 0
+        if cur_own or des_own:  # each side through the leading layers where it is not yet
+            f_cur = f_cur if cur_own else self.own(f_cur, grid)
+            f_des = f_des if des_own else self.own(f_des, grid)
+            start = self.lead
         x = torch.cat([f_cur, f_des], dim=0)  # [2B, N, C]: both images in one call
-        for kind, layer in zip(self.kinds, self.layers):
+        for kind, layer in zip(self.kinds[start:], self.layers[start:]):
             if kind == "self":
                 x = layer(x, angles)
             else:

@@ -87,11 +87,14 @@ class DesiredFeatures(NamedTuple):
     """[4, B, N, C] the backbone's coarse features (step 1)."""
     fine: torch.Tensor
     """[4, B, C_f, H16, W16] the fine CNN's features (step 5)."""
+    own: torch.Tensor | None = None
+    """[4, B, N, C] the coarse features through the matcher's leading self layers
+    (:meth:`MatchingTransformer.own`), which read the desired image alone (step 2's start)."""
 
     def turned(self, k: int) -> "DesiredFeatures":
         """The same for the desired image turned by k quarter turns (index j: its turn by j)."""
         order = [(k + j) % 4 for j in range(4)]
-        return DesiredFeatures(self.coarse[order], self.fine[order])
+        return DesiredFeatures(self.coarse[order], self.fine[order], None if self.own is None else self.own[order])
 
 
 class TurnHead(nn.Module):
@@ -169,9 +172,11 @@ class CNSNet(nn.Module):
         """uint8 RGB [B, 3, H, W] -> the desired image's own features, for ``forward``'s
         ``desired_feats`` (no gradient: a closed loop's cache; training computes them live)."""
         x = self.normalise(torch.cat([torch.rot90(desired, k, dims=(-2, -1)) for k in range(4)]))  # [4B, ...]
-        B = desired.shape[0]
+        B, p = desired.shape[0], self.config.patch
         coarse, fine = self.backbone(x), self.fine(x)
-        return DesiredFeatures(coarse.view(4, B, *coarse.shape[1:]), fine.view(4, B, *fine.shape[1:]))
+        own = self.matcher.own(coarse, (x.shape[-2] // p, x.shape[-1] // p))
+        return DesiredFeatures(coarse.view(4, B, *coarse.shape[1:]), fine.view(4, B, *fine.shape[1:]),
+                               own.view(4, B, *own.shape[1:]))
 
     def forward(self, current: torch.Tensor, desired: torch.Tensor, match_xy: torch.Tensor | None = None,
                 teacher: float = 0.0, turns: torch.Tensor | None = None, start: torch.Tensor | None = None,
@@ -329,18 +334,20 @@ class CNSNet(nn.Module):
         feats = self.backbone(torch.cat([cur, des]))
         return feats[:len(cur)], feats[len(cur):]
 
-    def _coarse(self, cur, des_img, grid, current_is_image: bool = False):
+    def _coarse(self, cur, des_img, grid, current_is_image: bool = False, cur_own: bool = False):
         """Steps (1)-(3) against another desired image (normalised [B, 3, H, W]), from the
-        current image's backbone features [B, N, C] (or, with ``current_is_image``, the image
-        itself, both in one backbone call): (S, confidence, log S, current features)."""
+        current image's backbone features [B, N, C] (those through the matcher's leading self
+        layers with ``cur_own``; or, with ``current_is_image``, the image itself, both in one
+        backbone call): (S, confidence, log S, current features)."""
         if current_is_image:
             return self._coarse_from(*self._features(cur, des_img), grid)
-        return self._coarse_from(cur, self.backbone(des_img), grid)
+        return self._coarse_from(cur, self.backbone(des_img), grid, cur_own=cur_own)
 
-    def _coarse_from(self, feats_cur, feats_des, grid):
-        """Steps (2)-(3) from backbone features [B, N, C] of both images: (S, confidence, log S,
-        current features)."""
-        g_cur, g_des = self.matcher(feats_cur, feats_des, grid)
+    def _coarse_from(self, feats_cur, feats_des, grid, cur_own: bool = False, des_own: bool = False):
+        """Steps (2)-(3) from backbone features [B, N, C] of both images (either side through
+        the matcher's leading self layers already with ``cur_own`` / ``des_own``): (S,
+        confidence, log S, current features)."""
+        g_cur, g_des = self.matcher(feats_cur, feats_des, grid, cur_own=cur_own, des_own=des_own)
         S, c, log_S = score_matrix(g_cur, g_des, self.config.temperature, return_log=True)
         return S, c, log_S, g_cur
 
@@ -389,6 +396,10 @@ class CNSNet(nn.Module):
             S, confidence, log_S, f_cur = self._coarse(x[:B], seen, grid, current_is_image=True)
             return S, confidence, log_S, f_cur, H.to(torch.float32), seen, turn_logits
         done = 0  # alignment passes already made
+        # a closed loop's step (the goal's features given, no gradient): the current image's
+        # features go through the matcher's leading self layers once, not once a matching, and
+        # the desired image's come from the goal's cache
+        reuse = desired_feats is not None and desired_feats.own is not None and not torch.is_grad_enabled()
         search = self.config.rotation_search and (turns is None or (self.config.turn_head and self.training))
         with torch.no_grad():  # only the last matching learns
             if search:
@@ -396,12 +407,14 @@ class CNSNet(nn.Module):
                 turned = torch.cat([des] + [torch.rot90(des, k, dims=(-2, -1)) for k in (1, 2, 3)])
                 feats_cur, feats_des = self._features(x[:B], turned,
                                                       None if desired_feats is None else desired_feats.coarse.flatten(0, 1))
-                parts = self._coarse_from(feats_cur.repeat(4, 1, 1), feats_des, grid)
+                if reuse:
+                    feats_cur, feats_des = self.matcher.own(feats_cur, grid), desired_feats.own.flatten(0, 1)
+                parts = self._coarse_from(feats_cur.repeat(4, 1, 1), feats_des, grid, cur_own=reuse, des_own=reuse)
                 H4 = torch.stack([turn_map(k, grid) for k in range(4) for _ in range(B)])  # [4B, 3, 3]
                 seen4 = turned
                 if self.config.turn_select == "aligned":
                     parts, H4, seen4 = self._align_pass(parts, H4, seen4, des.repeat(4, 1, 1, 1), feats_cur.repeat(4, 1, 1),
-                                                        grid, "similarity")
+                                                        grid, "similarity", cur_own=reuse)
                     done = 1
                 score = parts[1].mean(dim=-1).view(4, B).T  # [B, 4]
                 if self.config.turn_head:
@@ -422,13 +435,17 @@ class CNSNet(nn.Module):
                 seen = torch.stack([torch.rot90(des[b], k, dims=(-2, -1)) for b, k in enumerate(pick)])
                 feats_cur, feats_des = self._features(x[:B], seen, None if desired_feats is None else
                                                       torch.stack([desired_feats.coarse[k, b] for b, k in enumerate(pick)]))
-                S, confidence, log_S, f_cur = self._coarse_from(feats_cur, feats_des, grid)
+                if reuse:
+                    feats_cur = self.matcher.own(feats_cur, grid)
+                    feats_des = torch.stack([desired_feats.own[k, b] for b, k in enumerate(pick)])
+                S, confidence, log_S, f_cur = self._coarse_from(feats_cur, feats_des, grid, cur_own=reuse, des_own=reuse)
                 H = torch.stack([turn_map(k, grid) for k in pick])
             for p in range(done, self.config.align_passes):
                 kind = "similarity" if p == 0 else "homography"
                 (S, confidence, log_S, f_cur), H, seen = self._align_pass((S, confidence, log_S, f_cur), H, seen, des,
                                                                           feats_cur, grid, kind,
-                                                                          match=p < self.config.align_passes - 1)
+                                                                          match=p < self.config.align_passes - 1,
+                                                                          cur_own=reuse)
         if done == self.config.align_passes and not torch.is_grad_enabled():
             # the aligned search's own pass matched every pair against its final alignment
             # already (a pair whose fit failed, against its turned image): nothing to redo
@@ -437,14 +454,16 @@ class CNSNet(nn.Module):
         # current image's features again only where the backbone learns)
         learns = torch.is_grad_enabled() and any(q.requires_grad for q in self.backbone.parameters())
         S, confidence, log_S, f_cur = (self._coarse(x[:B], seen, grid, current_is_image=True) if learns
-                                       else self._coarse(feats_cur, seen, grid))
+                                       else self._coarse(feats_cur, seen, grid, cur_own=reuse))
         return S, confidence, log_S, f_cur, H.to(dev, torch.float32), seen, turn_logits
 
-    def _align_pass(self, parts, H, seen, des, feats_cur, grid, kind, match: bool = True):
+    def _align_pass(self, parts, H, seen, des, feats_cur, grid, kind, match: bool = True, cur_own: bool = False):
         """One alignment pass over M pairs: fit ``kind`` to the coarse matches of ``parts`` (S,
         confidence, log S, current features), mapped into the desired images ``des`` [M, 3, H,
         W] by ``H`` [M, 3, 3]; where a fit exists, warp ``des`` by it (``seen``) and, with
-        ``match``, match again. -> (parts, H, seen), unchanged where the fit failed."""
+        ``match``, match again (from the current images' backbone features ``feats_cur``,
+        through the matcher's leading self layers already with ``cur_own``). -> (parts, H,
+        seen), unchanged where the fit failed."""
         S = parts[0]
         fits = self._fits(S, H, grid, kind)
         ok = [b for b in range(len(fits)) if fits[b] is not None]
@@ -455,7 +474,7 @@ class CNSNet(nn.Module):
         H[idx.cpu()] = torch.from_numpy(np.stack([fits[b] for b in ok])).to(H.dtype)
         seen = seen.index_copy(0, idx, warp_to_current(des[idx], H[idx.cpu()], grid))
         if match:
-            new = self._coarse(feats_cur[idx], seen[idx], grid)
+            new = self._coarse(feats_cur[idx], seen[idx], grid, cur_own=cur_own)
             parts = tuple(t.index_copy(0, idx, n) for t, n in zip(parts, new))
         return parts, H, seen
 

@@ -56,8 +56,12 @@ class FineMatcher(nn.Module):
         at the point + A (u, v)): a crop rotated and scaled with the image's content."""
         B, C, H, W = img.shape
         N, c = xy.shape[1], self.crop
-        k = torch.arange(c, device=img.device, dtype=torch.float32) - (c - 1) / 2.0  # pixel offsets
         px = xy.float() * torch.tensor([W / grid[1], H / grid[0]], device=img.device)  # [B, N, 2] pixels
+        if A is None:
+            first = px - c / 2.0  # each crop's top-left corner, pixels
+            if bool(torch.isfinite(first).all()) and torch.equal(first, first.round()):
+                return pixel_crops(img.float(), first.long(), c)  # samples at pixel centres: the pixels
+        k = torch.arange(c, device=img.device, dtype=torch.float32) - (c - 1) / 2.0  # pixel offsets
         u, v = k.view(1, 1, 1, c), k.view(1, 1, c, 1)  # crop column, row offsets
         if A is None:
             gx, gy = px[..., 0, None, None] + u, px[..., 1, None, None] + v  # [B, N, 1, c], [B, N, c, 1]
@@ -89,6 +93,26 @@ class FineMatcher(nn.Module):
             offset = offset @ A.transpose(1, 2)  # the crop frame's offset in the desired image
         refined = coarse + offset
         return (refined, hidden.view(B, N, -1)) if return_hidden else refined
+
+
+def pixel_crops(img: torch.Tensor, first: torch.Tensor, c: int) -> torch.Tensor:
+    """img [B, C, H, W], ``first`` [B, N, 2] the integer pixel (x, y) of each crop's top-left
+    corner -> [B, N, C, c, c], the c x c pixels from there (zeros outside the image), as a view
+    with the layout :meth:`FineMatcher.crops` returns. A bilinear sample at a pixel centre is that
+    pixel, so this is what grid sampling there gives, read by indexing (the current image's crops
+    around the patch centres, every step of a closed loop)."""
+    B, C, H, W = img.shape
+    N = first.shape[1]
+    lo = max(0, -int(first.min()))  # zero margin each crops needs, at most
+    hi = max(0, int(first[..., 0].max()) + c - W, int(first[..., 1].max()) + c - H)
+    padded = F.pad(img, (lo, hi, lo, hi))  # [B, C, H + lo + hi, W + lo + hi]
+    Wp = W + lo + hi
+    k = torch.arange(c, device=img.device)
+    rows = first[..., 1, None] + lo + k  # [B, N, c]
+    cols = first[..., 0, None] + lo + k
+    index = (rows[..., :, None] * Wp + cols[..., None, :]).view(B, 1, N * c * c).expand(B, C, -1)
+    out = torch.gather(padded.flatten(2), 2, index)  # [B, C, N c c]
+    return out.view(B, C, N, c, c).permute(0, 2, 1, 3, 4)
 
 
 def fit_similarity(src: torch.Tensor, dst: torch.Tensor, weights: torch.Tensor | None = None,
