@@ -551,3 +551,61 @@ def test_the_policy_runs_the_backbone_on_the_current_image_alone_once_it_knows_t
     assert torch.equal(policy._goal[1].coarse, want.coarse) and torch.equal(policy._goal[1].fine, want.fine)
     policy.reset(other)
     assert policy._goal is None
+
+
+@pytest.mark.parametrize("cur_own, des_own", [(True, False), (False, True), (True, True)])
+def test_the_matcher_on_features_through_its_leading_self_layers_is_the_matcher_on_the_features(cur_own, des_own):
+    """MatchingTransformer.own runs the self layers before the first cross layer on one image
+    alone; handing its output to forward (cur_own / des_own) gives, bit for bit, what forward
+    computes from the plain features (both images' rows in one batch there)."""
+    from cnstrain.model.matching import MatchingTransformer
+
+    torch.manual_seed(3)
+    m = MatchingTransformer(32, 2, ("self", "self", "cross", "self", "cross")).eval()
+    assert m.lead == 2 and MatchingTransformer(32, 2, ("cross", "self")).lead == 0
+    f_cur, f_des = torch.randn(2, 16, 32), torch.randn(2, 16, 32)
+    with torch.no_grad():
+        want = m(f_cur, f_des, (4, 4))
+        got = m(m.own(f_cur, (4, 4)) if cur_own else f_cur, m.own(f_des, (4, 4)) if des_own else f_des, (4, 4),
+                cur_own=cur_own, des_own=des_own)
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+    assert not torch.equal(m.own(f_cur, (4, 4)), f_cur)  # the layers did run
+
+
+@pytest.mark.usefixtures("shared_cache")
+@pytest.mark.parametrize("search", [True, False])
+def test_a_closed_loop_step_reusing_the_leading_layers_is_bit_for_bit_the_step_without(search):
+    """A step given the goal's features (encode_desired) reuses their pass through the matcher's
+    leading self layers and runs the current image's once for its several matchings: on the
+    shipped weights and a rendered pair turned by 100 deg, with the quarter-turn search and
+    without, every output equals the step that recomputes them at each matching."""
+    from pathlib import Path
+
+    from cnstrain.export import with_model_settings
+    from cnstrain.model import load_model
+    from cnstrain.model.network import DesiredFeatures
+    from cnstrain.policy import NeuralPolicy
+
+    weights = Path(__file__).resolve().parents[2] / "policies" / "cpu-P-wide1-plane" / "model.safetensors"
+    policy = NeuralPolicy.from_checkpoint(weights)
+    model = policy.model
+    cur, des, *_ = rendered_turned_pair([-0.15, 0.1, 0.78])
+    cur, des = policy._tensor(cur), policy._tensor(des)
+    kwargs = {} if search else {"turns": torch.zeros(1, dtype=torch.long)}
+    calls = []
+    own = model.matcher.own
+    model.matcher.own = lambda f, grid: calls.append(len(f)) or own(f, grid)
+    with torch.inference_mode():
+        goal = model.encode_desired(des)
+        assert goal.own is not None and calls == [4]
+        calls.clear()
+        fast = model(cur, des, desired_feats=goal, **kwargs)
+        reused = list(calls)
+        calls.clear()
+        slow = model(cur, des, desired_feats=DesiredFeatures(goal.coarse, goal.fine), **kwargs)
+    # reuse: the current image once, then each aligned (warped) desired image; without: every
+    # matching runs the leading layers inside forward on both images of each pair
+    assert reused == ([1, 4] if search else [1, 1]) and calls == []
+    for name in ("log_norm", "direction", "scores", "confidence", "refined_xy", "polished_xy", "align_map", "plane_map"):
+        a, b = getattr(fast, name), getattr(slow, name)
+        assert torch.equal(torch.nan_to_num(a), torch.nan_to_num(b)), name

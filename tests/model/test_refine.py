@@ -11,6 +11,7 @@ from cnstrain.model.config import ModelConfig
 from cnstrain.model.matching import true_score_matrix
 from cnstrain.model.network import ServoOutput
 from cnstrain.model.refine import FineMatcher, argmax_centres, local_expectation
+from cnstrain.model.rope import patch_positions
 
 
 def test_crops_are_the_pixels_around_a_point_on_a_pixel_corner():
@@ -530,3 +531,28 @@ def test_plane_polish_leaves_patches_that_land_outside_the_desired_image_to_the_
     assert torch.equal(got[0, out], lk[0, out])
     inner = ((truth > 1.0) & (truth < 7.0)).all(dim=-1)[0]
     assert ((got - truth).norm(dim=-1)[0, inner] * 16).max() < 0.3
+
+
+@pytest.mark.parametrize("size, grid, crop", [(128, (8, 8), 40), (64, (4, 4), 8), (64, (4, 4), 20)])
+def test_crops_at_pixel_centres_are_read_by_indexing_bit_for_bit_as_grid_sampling_gives_them(size, grid, crop):
+    """The current image's crops around the patch centres (an even crop at even pixel positions:
+    every sample at a pixel centre) come from indexing (refine.pixel_crops); a frame given as the
+    identity takes the grid-sampling path: the two are equal, zeros outside the image included,
+    and so is the layout. Crops whose points are not on whole pixels are still grid-sampled."""
+    from cnstrain.model.refine import pixel_crops
+
+    torch.manual_seed(0)
+    img = torch.randn(2, 3, size, size)
+    m = FineMatcher(width=16, crop=crop)
+    src = patch_positions(*grid).expand(2, -1, -1)
+    eye = torch.eye(2).expand(2, 2, 2)
+    fast, slow = m.crops(img, src, grid), m.crops(img, src, grid, eye)
+    assert torch.equal(fast, slow) and fast.stride() == slow.stride()
+    # whole-pixel corners anywhere, off the image too
+    px = size / grid[0]
+    corner = torch.randint(-crop - 3, size + 3, (2, 5, 2))
+    xy = (corner.float() + crop / 2.0) / px
+    assert torch.equal(m.crops(img, xy, grid), m.crops(img, xy, grid, eye))
+    assert torch.equal(pixel_crops(img, corner, crop), m.crops(img, xy, grid, eye))
+    off = xy + 0.3 / px  # between pixel centres: bilinear
+    assert not torch.equal(m.crops(img, off, grid), m.crops(img, xy, grid))
