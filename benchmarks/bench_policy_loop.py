@@ -4,9 +4,11 @@
 (``model.align_passes``) does more on some steps than on others (the quarter-turn search every
 ``search_every`` steps, a second pass when the tracked turn moves), and the ground-plane polish
 costs what ECC needs to converge on the images it is given. This benchmark runs whole episodes
-of a committed benchmark set with one or more policies, one torch thread and one OpenCV thread,
-and reports per policy the mean wall time of ``act()`` per step (rendering and the loop are not
-counted), the frames per second that makes, and where the time goes: the coarse matching and
+of a committed benchmark set with one or more policies, each as ``cnstrain eval`` runs it (an
+exported policy with its card's Kalman filter, arrive threshold and confidence gate, so the
+episodes are the evaluation's own), one torch thread and one OpenCV thread, and reports per
+policy the mean wall time of ``act()`` per step (rendering, the loop and the Kalman filter are
+not counted), the frames per second that makes, and where the time goes: the coarse matching and
 alignment (``CNSNet._align``, or backbone and matcher without alignment), the refiner, the
 polish, the controller and the rest (resize, denormalisation, gravity centres, the hybrid law).
 The policies run one after the other on the same episodes, so on a shared machine run them in
@@ -57,9 +59,9 @@ class Timers:
 def time_policy(path: str, bench, episodes: list[int], renderer) -> dict:
     import cnstrain.model.network as network
     from cnstrain.evaluate.loop import run_episode
-    from cnstrain.evaluate.policies import build_policy, make_spec
+    from cnstrain.evaluate.policies import build_policy, card_spec
 
-    policy = build_policy(make_spec(path))
+    policy = build_policy(card_spec(path, dt=bench.recipe.loop.dt))  # as `cnstrain eval` runs it: the card's settings
     inner = getattr(policy, "policy", policy)  # the NeuralPolicy inside the loop's Kalman wrapper
     model = inner.model
     timers = Timers()

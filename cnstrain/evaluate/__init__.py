@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 from pathlib import Path
 
 from cnsdata.config import add_set_argument
@@ -25,7 +26,7 @@ from cnsdata.errors import UserError
 from .bench import (DEFAULT_MANIFEST_DIR, Benchmark, BenchRecipe, Episode, LoopConfig, build_benchmark,
                     load_bench_recipe, load_benchmark, read_manifest, write_manifest)
 from .loop import EpisodeResult, run_episode
-from .policies import NAMES, PolicySpec, build_policy, make_spec
+from .policies import NAMES, PolicySpec, build_policy, card_spec, make_spec
 
 __all__ = ["Benchmark", "BenchRecipe", "Episode", "EpisodeResult", "LoopConfig", "PolicySpec", "build_benchmark",
            "build_policy", "configure_parser", "evaluate_policy", "load_benchmark", "make_spec", "read_manifest",
@@ -85,25 +86,9 @@ def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path 
     b = bench if isinstance(bench, Benchmark) else load_benchmark(bench, progress=progress)
     opts = {k: v for k, v in options.items() if v is not None}
     opts.setdefault("dt", b.recipe.loop.dt)
-    spec = make_spec(policy, **opts)
-    if spec.neural:
-        import os
-
-        from cnstrain.policy import card_settings
-
-        card = card_settings(Path(spec.policy))  # how the exported policy is meant to run
-        if spec.arrive is None:  # its own threshold (0 without a card)
-            opts["arrive"] = card.arrive
-        for key, value in card.unsure_options().items():  # the card's, where not given
-            opts.setdefault(key, value)
-        if opts.get("kalman") is None and card.kalman is not None:
-            opts["kalman"] = True
-        if opts.get("kalman") and card.kalman is not None:
-            opts.setdefault("kalman_q", card.kalman[0])
-            opts.setdefault("kalman_r", card.kalman[1])
-
-        opts_threads = max(1, (os.cpu_count() or 1) // max(1, workers))
-        spec = make_spec(policy, **dict(opts, torch_threads=opts_threads))
+    spec = card_spec(policy, **opts)
+    if spec.neural:  # the cores shared among the workers
+        spec = dataclasses.replace(spec, torch_threads=max(1, (os.cpu_count() or 1) // max(1, workers)))
     n = len(b.episodes) if episodes is None else max(0, min(episodes, len(b.episodes)))
     if n == 0:
         raise UserError("no episode to run (--episodes must be at least 1)")

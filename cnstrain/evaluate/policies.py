@@ -101,6 +101,28 @@ def make_spec(policy: str, **options) -> PolicySpec:
     return PolicySpec(str(resolve_model_path(policy)), **options)
 
 
+def card_spec(policy: str, **options) -> PolicySpec:
+    """:func:`make_spec` for a policy run as its exported card says (``cnstrain eval`` and the
+    benchmarks): for an exported neural policy, its card.json's arrive threshold, confidence
+    gate and Kalman filter, each where ``options`` leave it None or out."""
+    opts = {k: v for k, v in options.items() if v is not None}
+    spec = make_spec(policy, **opts)
+    if not spec.neural:
+        return spec
+    from cnstrain.policy import card_settings
+
+    card = card_settings(Path(spec.policy))  # how the exported policy is meant to run
+    opts.setdefault("arrive", card.arrive)  # its own threshold (0 without a card)
+    for key, value in card.unsure_options().items():  # the card's, where not given
+        opts.setdefault(key, value)
+    if opts.get("kalman") is None and card.kalman is not None:
+        opts["kalman"] = True
+    if opts.get("kalman") and card.kalman is not None:
+        opts.setdefault("kalman_q", card.kalman[0])
+        opts.setdefault("kalman_r", card.kalman[1])
+    return make_spec(policy, **opts)
+
+
 def build_policy(spec: PolicySpec):
     """Instantiate the policy a spec names (in the worker that runs it)."""
     if spec.policy == "pbvs-oracle":

@@ -130,6 +130,13 @@ def test_an_exported_policys_card_settings_apply_unless_overridden(tmp_path, cap
     gated = evaluate_policy(str(d), bench, None, workers=1, plots=False)
     assert gated["label"] == "cnsv2 policy (Kalman, unsure below 0.2 for 7)"
     assert (gated["options"]["unsure_confidence"], gated["options"]["unsure_steps"]) == (0.2, 7)
+    # what the benchmarks build (benchmarks/bench_policy_loop.py) is the policy the eval runs
+    from cnstrain.evaluate.policies import build_policy, card_spec
+    from cnstrain.evaluate.smoothing import KalmanSmoothed
+
+    built = build_policy(card_spec(str(d)))
+    assert isinstance(built, KalmanSmoothed) and (built.policy.unsure_confidence, built.policy.unsure_steps) == (0.2, 7)
+    assert not isinstance(build_policy(card_spec(str(d), kalman=False)), KalmanSmoothed)
     assert "unsure_confidence" not in evaluate_policy(str(d), bench, None, workers=1, plots=False,
                                                       unsure_confidence=0.0)["options"]
     mine = evaluate_policy(str(d), bench, None, workers=1, plots=False, unsure_confidence=0.3, unsure_after=20)
