@@ -34,10 +34,11 @@ SHIPPED = "policies/cpu-P-wide1-plane"
 
 
 class Timers:
-    """Wall-clock totals of wrapped callables, by name."""
+    """Wall-clock totals of wrapped callables, by name, and their thread CPU time (``cpu``)."""
 
     def __init__(self):
         self.total = defaultdict(float)
+        self.cpu = defaultdict(float)
 
     def wrap(self, owner, attr: str, key: str):
         import torch
@@ -47,11 +48,12 @@ class Timers:
             owner, attr, fn = fn, "forward", fn.forward
 
         def timed(*args, **kwargs):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.thread_time()
             try:
                 return fn(*args, **kwargs)
             finally:
                 self.total[key] += time.perf_counter() - t
+                self.cpu[key] += time.thread_time() - c
 
         setattr(owner, attr, timed)
 
@@ -78,15 +80,33 @@ def time_policy(path: str, bench, episodes: list[int], renderer) -> dict:
             timers.wrap(model.refiner, "forward", "refiner")
         timers.wrap(model, "_control", "controller")
         timers.wrap(inner, "act", "act")
-        steps = 0
+        steps, before = 0, cpu_ticks()
         for e in episodes:
             steps += run_episode(policy, bench.episodes[e], renderer, bench.recipe.loop).steps
+        after = cpu_ticks()
     finally:
         for name, fn in saved.items():
             setattr(network, name, fn)
     ms = {k: v / steps * 1000 for k, v in timers.total.items()}
     ms["rest"] = ms["act"] - sum(v for k, v in ms.items() if k != "act")
-    return {"steps": steps, "ms": ms, "fps": 1000.0 / ms["act"]}
+    steal = None
+    if before and after and sum(after) > sum(before):
+        steal = (after[7] - before[7]) / (sum(after) - sum(before))
+    return {"steps": steps, "ms": ms, "fps": 1000.0 / ms["act"], "cpu_ms": timers.cpu["act"] / steps * 1000,
+            "steal": steal}
+
+
+def cpu_ticks() -> list[int] | None:
+    """The machine's CPU time counters (/proc/stat's first line: user, nice, system, idle, iowait,
+    irq, softirq, steal, ...), None where there are none. Steal is time a virtual machine's CPUs
+    waited for the host: on this project's shared 2-core machine the same steps have taken from
+    49 to 79 ms in one half hour, and the steal share of a run and ``act()``'s thread CPU time
+    beside its wall time tell a busy host from a slower step."""
+    try:
+        with open("/proc/stat") as f:
+            return [int(v) for v in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
 
 
 def reference_gflops(repeats: int = 7, calls: int = 400) -> float:
@@ -138,12 +158,15 @@ def main(argv=None):
     print(f"# act() in the closed loop: {a.bench}, episodes {a.episodes}, {a.threads} thread(s), {describe()}\n")
     before = reference_gflops()
     print(f"reference product before the runs: {before:.1f} GFLOPS\n")
-    print("| policy | steps | act ms | FPS | matching ms | refiner ms | polish ms | controller ms | rest ms |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| policy | steps | act ms | FPS | act CPU ms | steal | matching ms | refiner ms | polish ms | controller ms "
+          "| rest ms |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for path in a.policy or [SHIPPED]:
         r = time_policy(path, bench, episodes, renderer)
         m = r["ms"]
-        print(f"| `{path}` | {r['steps']} | {m['act']:.1f} | {r['fps']:.1f} | {m.get('matching', 0):.1f} | "
+        steal = "-" if r["steal"] is None else f"{100 * r['steal']:.0f} %"
+        print(f"| `{path}` | {r['steps']} | {m['act']:.1f} | {r['fps']:.1f} | {r['cpu_ms']:.1f} | {steal} | "
+              f"{m.get('matching', 0):.1f} | "
               f"{m.get('refiner', 0):.1f} | {m.get('polish', 0):.1f} | {m.get('controller', 0):.1f} | {m['rest']:.1f} |",
               flush=True)
     print(f"\nreference product after the runs: {reference_gflops():.1f} GFLOPS (before: {before:.1f})")
