@@ -86,9 +86,9 @@ class FineMatcher(nn.Module):
         src = patch_positions(*grid, cur.device).expand(B, -1, -1)
         with torch.no_grad():
             A = fit_similarity(src, coarse, weights) if self.align else None
-            first, second = self.crops(cur, src, grid), self.crops(des, coarse, grid, A)  # [B, N, 3, c, c] each
-            pair = first.new_empty(B, N, first.shape[2] + second.shape[2], *first.shape[3:])  # [B, N, 6, c, c]
-            pair[:, :, :first.shape[2]], pair[:, :, first.shape[2]:] = first, second  # (a cat, 3x faster on strided crops)
+            own, other = self.crops(cur, src, grid), self.crops(des, coarse, grid, A)  # [B, N, 3, c, c] each, strided
+            pair = own.new_empty(B, N, 2 * own.shape[2], *own.shape[3:])  # [B, N, 6, c, c]
+            pair[:, :, :own.shape[2]], pair[:, :, own.shape[2]:] = own, other  # a cat; 0.14 against 0.40 ms
         hidden = self.net[:-1](pair.reshape(B * N, *pair.shape[2:]))
         offset = self.net[-1](hidden).view(B, N, 2).float()
         if A is not None:
@@ -105,7 +105,7 @@ def pixel_crops(img: torch.Tensor, first: torch.Tensor, c: int) -> torch.Tensor:
     around the patch centres, every step of a closed loop)."""
     B, C, H, W = img.shape
     N = first.shape[1]
-    lo = max(0, -int(first.min()))  # zero margin each crops needs, at most
+    lo = max(0, -int(first.min()))  # the zero margins the crops need
     hi = max(0, int(first[..., 0].max()) + c - W, int(first[..., 1].max()) + c - H)
     padded = F.pad(img, (lo, hi, lo, hi))  # [B, C, H + lo + hi, W + lo + hi]
     Wp = W + lo + hi
