@@ -322,6 +322,8 @@ class NeuralPolicy:
         the visibility weights (out.scores holds it times the weights, which would pull the
         desired centre towards the origin by up to a quarter: a spurious switch to the hybrid
         law)."""
+        if out.read_rows is not None:  # the network computed them for its controller
+            return out.read_rows[0].double().cpu().numpy()
         matched = out.read_xy
         if matched is None:
             return out.scores[0].double().cpu().numpy()

@@ -16,6 +16,8 @@ aligned image (which is in the current image's frame) to the desired image: the 
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import cv2
 import numpy as np
 import torch
@@ -54,15 +56,22 @@ def warp_to_current(img: torch.Tensor, H: torch.Tensor, grid: tuple[int, int]) -
     """The aligned image A(p) = img(H p): ``img`` [B, 3, Hpx, Wpx] (float, any normalisation),
     ``H`` [B, 3, 3] in patch units; bilinear, zeros outside ``img``. -> [B, 3, Hpx, Wpx]."""
     B, _, Hp, Wp = img.shape
-    ys = (torch.arange(Hp, dtype=torch.float64) + 0.5) * grid[0] / Hp
-    xs = (torch.arange(Wp, dtype=torch.float64) + 0.5) * grid[1] / Wp
-    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
-    pts = torch.stack([gx, gy], dim=-1).view(1, Hp * Wp, 2).expand(B, -1, -1)
-    q = map_points(H, pts.float()).double()  # desired patch units
+    q = map_points(H, _pixel_centres(Hp, Wp, grid[0], grid[1]).expand(B, -1, -1)).double()  # desired patch units
     q = torch.nan_to_num(q, nan=-1e6)
     g = torch.stack([2 * q[..., 0] / grid[1] - 1, 2 * q[..., 1] / grid[0] - 1], dim=-1)
     return F.grid_sample(img.float(), g.view(B, Hp, Wp, 2).to(img.device, torch.float32), mode="bilinear",
                          padding_mode="zeros", align_corners=False)
+
+
+@lru_cache(maxsize=16)
+def _pixel_centres(Hp: int, Wp: int, h16: int, w16: int) -> torch.Tensor:
+    """[1, Hp * Wp, 2] fp32 the pixel centres (x, y) of an Hp x Wp image in patch units of an
+    h16 x w16 grid, row-major: computed once per size (read-only; every aligning step warps)."""
+    with torch.no_grad(), torch.inference_mode(False):
+        ys = (torch.arange(Hp, dtype=torch.float64) + 0.5) * h16 / Hp
+        xs = (torch.arange(Wp, dtype=torch.float64) + 0.5) * w16 / Wp
+        gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+        return torch.stack([gx, gy], dim=-1).view(1, Hp * Wp, 2).float()
 
 
 def robust_map(src: np.ndarray, dst: np.ndarray, kind: str, threshold: float) -> tuple[np.ndarray | None, int]:

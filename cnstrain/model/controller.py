@@ -21,6 +21,7 @@ from torch import nn
 
 from .blocks import Block
 from .config import CONTROLLER_HEADS
+from .precision import full_precision
 from .rope import grid_rotations, patch_positions
 from .velocity import sigma_inv
 
@@ -58,7 +59,7 @@ class Controller(nn.Module):
             return out[:, 0], out[:, 1:]
         if displacement is None or weight is None:
             raise ValueError("the 'error' controller head needs the matches' displacement and weight")
-        with torch.autocast(device_type=x.device.type, enabled=False):
+        with full_precision(x.device.type):
             B, N = x.shape[:2]
             gain = self.gain(x.float()).view(B, N, 6, 2)
             logit = self.attend(x.float()).squeeze(-1) + torch.log(weight.float().clamp_min(1e-6))

@@ -13,6 +13,7 @@ import torch
 from torch import nn
 
 from .blocks import Block
+from .precision import full_precision
 from .rope import grid_rotations
 
 
@@ -72,7 +73,7 @@ def score_matrix(f_cur: torch.Tensor, f_des: torch.Tensor, temperature: float = 
       with ``return_log``, also log S [B, N_c, N_d] (log-softmax: finite where S underflows),
       what the matching loss reads.
     """
-    with torch.autocast(device_type=f_cur.device.type, enabled=False):
+    with full_precision(f_cur.device.type):
         fc, fd = f_cur.float(), f_des.float()
         logits = fc @ fd.transpose(1, 2) / (math.sqrt(fc.shape[-1]) * temperature)
         log_S = torch.log_softmax(logits, dim=-1)

@@ -66,6 +66,11 @@ class ServoOutput(NamedTuple):
     from (OpenCV pixels of the network's images, desired = H current; NaN where the pair took
     the fallback): a closed loop's next start with ``model.track_plane``."""
 
+    read_rows: torch.Tensor | None = None
+    """[B, N_c, N_d] (``model.refine``) the score matrix a perfect matcher would give at
+    :attr:`read_xy` (bilinear, without the weights ``scores`` carries): what a closed loop's
+    gravity centres read, computed once here."""
+
     @property
     def read_xy(self) -> torch.Tensor | None:
         """The matches a refined-match controller read: the polished ones with
@@ -213,7 +218,7 @@ class CNSNet(nn.Module):
             raise ValueError(f"image size {H} x {W} is not a multiple of the patch {p}")
         grid = (H // p, W // p)
         x = self.normalise(torch.cat([current, desired], dim=0))  # [2B, 3, H, W]
-        refined = vis_logit = cert_logit = polished = coarse_xy = H = turn_logits = plane_map = None
+        refined = vis_logit = cert_logit = polished = coarse_xy = H = turn_logits = plane_map = read_rows = None
         ctrl_xy = ctrl_w = None  # the matches the "error" head reads: [B, N, 2] patch units, [B, N]
 
         if self.config.matches_from == "truth":
@@ -260,7 +265,8 @@ class CNSNet(nn.Module):
                     ctrl_xy = polished
                 elif self.config.refine_lk:
                     polished = ctrl_xy = lucas_kanade_polish(current, desired, ctrl_xy, grid, ctrl_w)
-                S_ctrl = true_score_matrix(ctrl_xy, grid)[0] * ctrl_w.unsqueeze(-1)
+                read_rows = true_score_matrix(ctrl_xy, grid)[0]
+                S_ctrl = read_rows * ctrl_w.unsqueeze(-1)
                 if teacher > 0.0:
                     if match_xy is None:
                         raise ValueError("teacher > 0 needs the batch's match_xy")
@@ -280,7 +286,7 @@ class CNSNet(nn.Module):
         log_norm, direction = self._control(x, grid, S, ctrl_xy, ctrl_w,
                                             None if desired_feats is None else desired_feats.fine[0])
         return ServoOutput(log_norm, direction, S, confidence, grid, log_S, refined, vis_logit, cert_logit, polished,
-                           coarse_xy, turn_logits, H, plane_map)
+                           coarse_xy, turn_logits, H, plane_map, read_rows)
 
     def _control(self, x, grid, S, ctrl_xy, ctrl_w, fine_des=None):
         """Steps (4)-(6) on normalised images x [2B, 3, H, W] (current then desired) and the score

@@ -32,8 +32,12 @@ depends on the patch position (docs/model.md).
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import torch
 import torch.nn.functional as F
+
+from .precision import full_precision
 
 EMPTY_ANCHOR_EPS = 1e-12
 """Anchors whose summed kernel weight is at most this have no particle in range: P = 0."""
@@ -68,17 +72,27 @@ def splat_to_anchors(S: torch.Tensor, grid: tuple[int, int], K: int) -> torch.Te
     """
     H, W = grid
     B = S.shape[0]
-    with torch.autocast(device_type=S.device.type, enabled=False):
+    with full_precision(S.device.type):
         if S.dtype not in (torch.float32, torch.float64):
             S = S.float()
-        Ax = axis_kernel(W, K, S.dtype, S.device)  # [W, K, W]
-        Ay = axis_kernel(H, K, S.dtype, S.device)  # [H, K, H]
+        Ax_t, Ay, inverse = _splat_kernels(H, W, K, S.dtype, S.device)
         S5 = S.reshape(B, H, W, H, W)  # [B, h_c, w_c, h_d, w_d]
-        T = torch.matmul(S5, Ax.transpose(1, 2))  # [B, h_c, w_c, h_d, j_x]: contract w_d
-        num = torch.matmul(Ay.unsqueeze(1), T)  # [B, h_c, w_c, j_y, j_x]: contract h_d
-        den = Ay.sum(-1)[:, None, :, None] * Ax.sum(-1)[None, :, None, :]  # [h_c, w_c, j_y, j_x]
-        P = num * _safe_inverse(den)
+        T = torch.matmul(S5, Ax_t)  # [B, h_c, w_c, h_d, j_x]: contract w_d
+        num = torch.matmul(Ay, T)  # [B, h_c, w_c, j_y, j_x]: contract h_d
+        P = num * inverse
         return P.reshape(B, H, W, K * K).permute(0, 3, 1, 2)
+
+
+@lru_cache(maxsize=32)
+def _splat_kernels(H: int, W: int, K: int, dtype: torch.dtype, device: torch.device):
+    """The constants of :func:`splat_to_anchors` for a grid, computed once (read-only; a
+    closed loop splats every step): the x kernel transposed [W, W, K], the y kernel [H, 1, K,
+    H] and the safe inverse of the anchors' summed weights [H, W, K, K]."""
+    with torch.no_grad(), torch.inference_mode(False):
+        Ax = axis_kernel(W, K, dtype, device)  # [W, K, W]
+        Ay = axis_kernel(H, K, dtype, device)  # [H, K, H]
+        den = Ay.sum(-1)[:, None, :, None] * Ax.sum(-1)[None, :, None, :]  # [h_c, w_c, j_y, j_x]
+        return Ax.transpose(1, 2), Ay.unsqueeze(1), _safe_inverse(den)
 
 
 def splat_to_anchors_reference(S: torch.Tensor, grid: tuple[int, int], K: int) -> torch.Tensor:
@@ -145,7 +159,7 @@ def representation_S(S: torch.Tensor, grid: tuple[int, int], K: int) -> torch.Te
     a shift of both images moves the peak across channels."""
     H, W = grid
     B = S.shape[0]
-    with torch.autocast(device_type=S.device.type, enabled=False):
+    with full_precision(S.device.type):
         S = S if S.dtype in (torch.float32, torch.float64) else S.float()
         s = F.interpolate(S.reshape(B * H * W, 1, H, W), size=(K, K), mode="bilinear", align_corners=False)
         return s.reshape(B, H, W, K * K).permute(0, 3, 1, 2) * (H * W)
@@ -158,7 +172,7 @@ def representation_M(S: torch.Tensor, grid: tuple[int, int], patch_xy: torch.Ten
     ``patch_xy`` [N, 2] are the patch centres (x, y) in patch units."""
     H, W = grid
     B = S.shape[0]
-    with torch.autocast(device_type=S.device.type, enabled=False):
+    with full_precision(S.device.type):
         xy = patch_xy.to(torch.float32 if S.dtype != torch.float64 else S.dtype)
         matched = S.to(xy.dtype) @ xy  # [B, N, 2]
         half = torch.tensor([W / 2.0, H / 2.0], dtype=xy.dtype, device=xy.device)

@@ -13,16 +13,25 @@ from functools import lru_cache
 
 import torch
 
+from .precision import full_precision
+
 
 def patch_positions(h16: int, w16: int, device=None) -> torch.Tensor:
     """Patch-centre coordinates [N, 2] (x = column + 0.5, y = row + 0.5) in patch units,
-    row-major (i = row * W16 + column), fp32."""
-    ys, xs = torch.meshgrid(
-        torch.arange(h16, dtype=torch.float32, device=device),
-        torch.arange(w16, dtype=torch.float32, device=device),
-        indexing="ij",
-    )
-    return torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=-1) + 0.5
+    row-major (i = row * W16 + column), fp32: a fresh copy of the grid's, which is computed once
+    (a closed-loop step asks for it some eight times)."""
+    return _patch_positions(h16, w16, None if device is None else torch.device(device)).clone()
+
+
+@lru_cache(maxsize=64)
+def _patch_positions(h16: int, w16: int, device: torch.device | None) -> torch.Tensor:
+    with torch.no_grad(), torch.inference_mode(False):
+        ys, xs = torch.meshgrid(
+            torch.arange(h16, dtype=torch.float32, device=device),
+            torch.arange(w16, dtype=torch.float32, device=device),
+            indexing="ij",
+        )
+        return torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=-1) + 0.5
 
 
 def rope_angles(pos: torch.Tensor, head_dim: int, theta: float = 100.0) -> torch.Tensor:
@@ -60,12 +69,14 @@ def apply_rope(x: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:
     multiplied by exp(i angle_m), i.e. (x_2m cos - x_2m+1 sin, x_2m sin + x_2m+1 cos), in one
     complex product (an order of magnitude faster on a CPU than the same with cos, sin and a
     stack of the two halves)."""
-    with torch.autocast(device_type=x.device.type, enabled=False):
-        real = torch.promote_types(x.dtype, torch.float32)
+    # (dtype conversions only where they convert: a step rotates some forty tensors, and each
+    # call of a no-op conversion still costs a dispatch)
+    with full_precision(x.device.type):
+        real = x.dtype if x.dtype in (torch.float32, torch.float64) else torch.promote_types(x.dtype, torch.float32)
         rot = angles if angles.is_complex() else torch.polar(torch.ones_like(angles, dtype=real), angles.to(real))
-        pairs = x.to(real).reshape(*x.shape[:-1], -1, 2)
+        pairs = (x if x.dtype == real else x.to(real)).reshape(*x.shape[:-1], -1, 2)
         if pairs.stride(-1) != 1 or any(s % 2 for s in pairs.stride()[:-1]) or pairs.storage_offset() % 2:
             pairs = pairs.contiguous()
         z = torch.view_as_complex(pairs)
-        out = torch.view_as_real(z * rot.to(z.dtype)).flatten(-2)
-    return out.to(x.dtype)
+        out = torch.view_as_real(z * (rot if rot.dtype == z.dtype else rot.to(z.dtype))).flatten(-2)
+    return out if out.dtype == x.dtype else out.to(x.dtype)

@@ -609,3 +609,17 @@ def test_a_closed_loop_step_reusing_the_leading_layers_is_bit_for_bit_the_step_w
     for name in ("log_norm", "direction", "scores", "confidence", "refined_xy", "polished_xy", "align_map", "plane_map"):
         a, b = getattr(fast, name), getattr(slow, name)
         assert torch.equal(torch.nan_to_num(a), torch.nan_to_num(b)), name
+
+
+def test_warp_grid_is_the_pixel_centres_and_stays_unchanged():
+    """warp_to_current's cached pixel grid: the identity map returns the image itself (pixel
+    centres sampled, up to fp32 rounding of the sample points), at two sizes, and a warp of
+    another batch size in between changes nothing of a later call."""
+    gen = torch.Generator().manual_seed(5)
+    for size, grid in ((32, (4, 4)), (48, (3, 3))):
+        img = torch.randn(3, 3, size, size, generator=gen)
+        eye = torch.eye(3, dtype=torch.float64).expand(3, 3, 3)
+        first = warp_to_current(img, eye, grid)
+        torch.testing.assert_close(first, img, rtol=0, atol=1e-4)
+        warp_to_current(img[:1], turn_map(1, grid)[None], grid)
+        assert torch.equal(warp_to_current(img, eye, grid), first)

@@ -192,3 +192,24 @@ def test_gravity_centres_of_a_refined_policy_are_those_of_its_matches_whatever_t
     np.testing.assert_allclose(pol.last.xg_des, w @ matched, atol=1e-5)
     assert float(torch.sigmoid(out.visibility_logit).max()) < 0.05
     assert np.linalg.norm(pol.last.xg_des) > 1.0  # what the weighted rows gave: about 0.02 x the centre
+
+
+@pytest.mark.parametrize("settings", [{}, {"refine_lk": True}, {"refine_lk": True, "refine_plane": True}])
+def test_read_rows_are_the_bilinear_rows_of_the_matches_read(settings):
+    """ServoOutput.read_rows, which the policy's gravity centres read: the perfect matcher's S at
+    the matches the controller read (refined or polished), bit for bit what true_score_matrix
+    gives for them, and ``scores`` is it times the weights."""
+    from cnstrain.model.matching import true_score_matrix
+
+    torch.manual_seed(1)
+    model = CNSNet(ModelConfig(**TINY, refine=True, refine_width=8, refine_crop=16, controller_head="error",
+                               **settings)).eval()
+    gen = torch.Generator().manual_seed(2)
+    cur = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8, generator=gen)
+    des = torch.roll(cur, (3, -2), dims=(-2, -1))
+    with torch.no_grad():
+        out = model(cur, des)
+    expected, _ = true_score_matrix(out.read_xy.float(), out.grid)
+    assert torch.equal(out.read_rows, expected)
+    weights = torch.sigmoid(out.visibility_logit)
+    assert torch.equal(out.scores, expected * weights.unsqueeze(-1))

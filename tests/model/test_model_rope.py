@@ -67,3 +67,27 @@ def test_grid_rotations_are_computed_once_and_equal_the_direct_ones():
     x = torch.randn(1, 9, 8, requires_grad=True)
     apply_rope(x, b).sum().backward()
     assert x.grad is not None
+
+
+def test_patch_positions_are_a_fresh_copy_of_the_closed_form():
+    """The cached grid is handed out as a copy: a caller writing into it changes no later call."""
+    expected = torch.tensor([[c + 0.5, r + 0.5] for r in range(3) for c in range(5)])
+    first = patch_positions(3, 5)
+    assert torch.equal(first, expected) and first.dtype == torch.float32
+    first += 100.0
+    assert torch.equal(patch_positions(3, 5, "cpu"), expected)
+    with torch.inference_mode():
+        inside = patch_positions(3, 5)
+    assert torch.equal(inside, expected)
+    assert not patch_positions(3, 5).is_inference()  # usable with autograd after an inference-mode call
+
+
+def test_rope_runs_in_fp32_under_autocast():
+    """Under bf16 autocast the rotation is computed in fp32 on the bf16 input and handed back in
+    bf16: exactly what it gives outside autocast."""
+    x = torch.randn(2, 4, 12, 8).to(torch.bfloat16)
+    a = grid_rotations(3, 4, 8)
+    ref = apply_rope(x, a)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        inside = apply_rope(x, a)
+    assert inside.dtype == torch.bfloat16 and torch.equal(inside, ref)
