@@ -35,7 +35,6 @@ from cnsdata.errors import UserError
 
 from .model import CNSNet, load_model
 from .model.network import DesiredFeatures
-from .model.matching import true_score_matrix
 from .model.rope import patch_positions
 
 
@@ -319,16 +318,11 @@ class NeuralPolicy:
     def _matching_rows(out) -> np.ndarray:
         """The score matrix of the matches the controller read, rows summing to 1 (what the
         gravity centres need): S itself, or with refined matches their bilinear spread without
-        the visibility weights (out.scores holds it times the weights, which would pull the
-        desired centre towards the origin by up to a quarter: a spurious switch to the hybrid
-        law)."""
-        if out.read_rows is not None:  # the network computed them for its controller
-            return out.read_rows[0].double().cpu().numpy()
-        matched = out.read_xy
-        if matched is None:
-            return out.scores[0].double().cpu().numpy()
-        S, _ = true_score_matrix(matched[:1].float(), out.grid)
-        return S[0].double().cpu().numpy()
+        the visibility weights (``out.read_rows``; out.scores holds it times the weights, which
+        would pull the desired centre towards the origin by up to a quarter: a spurious switch
+        to the hybrid law)."""
+        rows = out.scores if out.read_rows is None else out.read_rows
+        return rows[0].double().cpu().numpy()
 
     def patch_to_normalized(self, xy_patches: np.ndarray, K_real: Intrinsics) -> np.ndarray:
         """Patch-unit points [N, 2] at the network's resolution -> normalised coordinates [N, 2]
