@@ -127,12 +127,22 @@ def _source_card(run: Path) -> dict | None:
 
 def chain_entry(chain: str | Path) -> dict:
     """The card's ``chain``: the chain recipe that makes the policy and its steps (kind, recipe,
-    output), so the model card can name the data recipes and stages."""
-    from .chain import build_steps, load_chain_recipe
+    output), so the model card can name the data recipes and stages; with each step this
+    checkout's chain has finished, the digest of what it made (its record under
+    ``runs/chains/NAME``; :mod:`cnstrain.chain.provenance`), so that a reproduction can say where
+    it parts (``cnstrain chain RECIPE --compare POLICY``)."""
+    from .chain import Chain
+    from .chain.runner import Record
 
-    steps = build_steps(load_chain_recipe(chain), chain)
-    return {"recipe": str(chain), "steps": [{"step": s.name, "kind": s.kind, "recipe": s.recipe, "out": s.output}
-                                            for s in steps]}
+    c = Chain(chain)
+    steps = []
+    for s in c.steps:
+        entry = {"step": s.name, "kind": s.kind, "recipe": s.recipe, "out": s.output}
+        rec = Record.read(c.record_path(s))
+        if rec is not None and rec.status == "done" and rec.output_digest:
+            entry["output_digest"] = rec.output_digest
+        steps.append(entry)
+    return {"recipe": str(chain), "steps": steps}
 
 
 def export_policy(run: str | Path, out: str | Path, results: list[str] = (), half: bool = True, arrive: float = 0.0,

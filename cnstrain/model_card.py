@@ -93,6 +93,11 @@ def model_card(card: dict, recipe: dict, where: str) -> str:
     name = card.get("name") or where
     chain = card.get("chain") or {}
     make = f"`cnstrain chain {chain['recipe']}`" if chain.get("recipe") else "not recorded (exported without --chain)"
+    recorded = sum(bool(s.get("output_digest")) for s in chain.get("steps", []))
+    if recorded:
+        make += (f"; what {recorded} of its {len(chain['steps'])} steps made is recorded in card.json: "
+                 f"`cnstrain chain {chain['recipe']} --compare {where}` names the step where a reproduction parts "
+                 "(compare with a copy of this folder, which the chain's export overwrites)")
     params = f"{card['parameters'] / 1e6:.2f} M parameters, " if card.get("parameters") else ""
     bench = next((e["bench"] for e in card.get("closed_loop", [])), "sim-v1-near")
     lines = [f"# Policy `{where}`", "", card.get("about") or f"The exported weights of the training run `{name}`.", "",

@@ -7,7 +7,9 @@ writes, the content of its file: a dataset's manifest, a policy's weights and ca
 bytes). Equal keys mean equal outputs, since every command is deterministic in its inputs; no
 timestamp is read. Before a step runs, its record ``runs/chains/NAME/steps/STEP.json`` is
 written with the key and ``status = "running"``; after the command succeeds and its output is
-complete by the command's own account, ``status = "done"`` with its wall time. So:
+complete by the command's own account, ``status = "done"`` with its wall time and the digest of
+what it made (:mod:`cnstrain.chain.provenance`; the key says what a step was asked to do, the
+digest what it did). So:
 
 - key and record agree, status done, output complete: the step is skipped;
 - a step that was interrupted (Ctrl-C, a kill, a failure) runs again, and the command resumes
@@ -37,6 +39,7 @@ from pathlib import Path
 from cnsdata.errors import UserError
 from cnsdata.fileio import atomic_write_text, file_sha256
 
+from .provenance import output_digest
 from .recipe import load_chain_recipe
 from .steps import Step, build_steps, norm, within
 
@@ -100,6 +103,8 @@ class Record:
     log: str
     wall_s: float = 0.0
     finished: str = ""
+    output_digest: str = ""
+    """What the step made (:mod:`cnstrain.chain.provenance`), recorded when it is done."""
 
     def write(self, path: Path) -> None:
         atomic_write_text(path, json.dumps(self.__dict__, indent=1, sort_keys=True) + "\n")
@@ -107,7 +112,8 @@ class Record:
     @staticmethod
     def read(path: Path) -> Record | None:
         try:
-            return Record(**json.loads(path.read_text()))
+            fields = json.loads(path.read_text())
+            return Record(**{k: v for k, v in fields.items() if k in Record.__dataclass_fields__})
         except (OSError, ValueError, TypeError):
             return None
 
@@ -184,6 +190,9 @@ class Chain:
                 outcomes.append(Outcome(step, "skipped" if what == "skip" else "to run", rec.wall_s if rec else None))
                 continue
             if what == "skip":
+                if not rec.output_digest:  # done before digests were recorded
+                    rec.output_digest = output_digest(step.kind, step.output) or ""
+                    rec.write(self.record_path(step))
                 self.line(step, f"done before (in {duration(rec.wall_s)}), skipped")
                 outcomes.append(Outcome(step, "skipped", rec.wall_s))
                 continue
@@ -213,6 +222,7 @@ class Chain:
             raise UserError(f"step {step.number}/{len(self.steps)} ({step.name}) {problem}: {_last_line(log)} "
                             f"(log: {log})")
         record.status = "done"
+        record.output_digest = output_digest(step.kind, step.output) or ""
         record.write(self.record_path(step))
         self.line(step, f"ran in {duration(record.wall_s)}")
         return Outcome(step, "ran", record.wall_s)

@@ -2,7 +2,8 @@
 round, the exports and a few episodes): Ctrl-C in the middle and the same command again give
 the weights of an uninterrupted run; a finished chain run again redoes nothing (no output
 touched); a changed step reruns with the steps that read it and no other; a resuming step whose
-inputs changed under its output is refused."""
+inputs changed under its output is refused; each step's digest of what it made goes into the
+card, and ``--compare`` finds the step where two runs part."""
 
 import hashlib
 import json
@@ -14,6 +15,8 @@ import time
 from pathlib import Path
 
 import pytest
+
+from cnstrain.chain.provenance import dataset_digest, results_digest, weights_digest
 
 ROOT = Path(__file__).resolve().parents[2]
 CHAIN = "recipes/chains/tiny.toml"
@@ -130,6 +133,46 @@ def test_a_finished_chain_run_again_redoes_nothing(work, interrupted_then_finish
     assert outputs(work) == before  # not a byte nor a timestamp changed, logs included
 
 
+def compare(work: Path, ref: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "cnstrain", "chain", CHAIN, "--compare", str(ref)], cwd=work,
+                          capture_output=True, text=True, timeout=120)
+
+
+@pytest.fixture(scope="module")
+def card_before_change(work, interrupted_then_finished, tmp_path_factory):
+    """The exported card and weights as the chain first made them, kept aside."""
+    keep = tmp_path_factory.mktemp("kept") / "runs/chains/tiny/shipped"
+    keep.parent.mkdir(parents=True)
+    import shutil
+
+    shutil.copytree(work / "runs/chains/tiny/shipped", keep)
+    return keep
+
+
+def test_the_card_records_what_each_step_made(work, interrupted_then_finished, card_before_change):
+    steps = json.loads((card_before_change / "card.json").read_text())["chain"]["steps"]
+    got = {s["step"]: s.get("output_digest") for s in steps}
+    # every step before the final export, read back from what is on disk now
+    assert got["generate-tiny"] == dataset_digest(work / "data/tiny")
+    assert got["dagger-tiny-dagger"] == dataset_digest(work / "data/tiny-dagger")
+    assert got["fit-tiny-P"] == weights_digest(work / "runs/tiny-P")
+    assert got["export-for-eval"] == weights_digest(work / "runs/chains/tiny/policy")
+    assert got["eval-chain-tiny-policy-near"] == results_digest(work / "results/chain-tiny/policy-near")
+    assert got["export-chains-tiny-shipped"] is None  # the export writing the card cannot know its own
+    assert len({d for d in got.values() if d}) == 7
+    # the two exports of one run hold the same tensors, in files whose cards differ
+    assert weights_digest(card_before_change) == got["export-for-eval"]
+    readme = (card_before_change / "README.md").read_text()
+    assert "what 7 of its 8 steps made is recorded in card.json" in readme
+    assert "`cnstrain chain recipes/chains/tiny.toml --compare runs/chains/tiny/shipped`" in readme
+
+
+def test_compared_with_its_own_card_every_step_is_equal(work, card_before_change):
+    p = compare(work, card_before_change)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "all 8 compared steps are equal" in p.stdout  # seven recorded, the folder's own weights the eighth
+
+
 def test_a_changed_step_reruns_with_what_reads_it(work, interrupted_then_finished):
     oracle = 'out = "results/chain-tiny/pbvs-oracle-near"\nepisodes = 2'
     p = edited_chain(work, oracle, oracle.replace("episodes = 2", "episodes = 1"))
@@ -139,6 +182,17 @@ def test_a_changed_step_reruns_with_what_reads_it(work, interrupted_then_finishe
     res = json.loads((work / "results/chain-tiny/pbvs-oracle-near/results.json").read_text())
     card = json.loads((work / "runs/chains/tiny/shipped/card.json").read_text())
     assert res["summary"]["episodes"] == card["baselines"][0]["episodes"] == 1
+
+
+def test_compare_names_the_step_where_two_runs_part(work, card_before_change):
+    """After the oracle's evaluation ran with one episode instead of two, against the card of
+    the first run: that step differs, the steps before it and the weights after it do not."""
+    p = compare(work, card_before_change)
+    assert p.returncode == 1, p.stdout + p.stderr
+    assert "the runs part at step 7 (eval-chain-tiny-pbvs-oracle-near): its episodes differ, after 6 equal steps" in p.stdout
+    assert "1 of 8 compared steps differ" in p.stdout
+    gone = compare(work, work / "nowhere")
+    assert gone.returncode == 2 and "\n" not in gone.stderr.strip() and "nowhere" in gone.stderr
 
 
 def test_a_resuming_step_whose_inputs_changed_is_refused(work, interrupted_then_finished):
