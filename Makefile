@@ -7,7 +7,7 @@ DEMO   ?= demo
 
 CHAIN  ?= recipes/chains/cpu-P-wide1-plane.toml
 
-.PHONY: demo test install install-test clean-demo reproduce
+.PHONY: demo test install install-test clean-demo reproduce replay
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -38,6 +38,11 @@ test: install-test
 # each step is skipped once done, so the same command after an interruption goes on.
 reproduce: install
 	$(BIN)/cnstrain chain $(CHAIN)
+
+# The shipped policy's last stage again from the committed predecessor, and its closed loop on
+# near, cns and default (about half an hour): a check of the shipped weights.
+replay: install
+	$(BIN)/cnstrain chain recipes/chains/cpu-P-wide1-replay.toml
 
 clean-demo:
 	rm -rf $(DEMO)

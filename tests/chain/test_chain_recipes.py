@@ -96,6 +96,28 @@ def test_the_shipped_chain_prints_its_commands_on_a_clean_clone(clean_clone, cap
     assert not (clean_clone / "runs").exists()
 
 
+def test_the_replay_chain_is_the_shipped_wide_stage_from_the_committed_predecessor(clean_clone, capsys):
+    """recipes/chains/cpu-P-wide1-replay.toml: the shipped chain's four data steps as they are,
+    the wide stage's recipe with only its start changed, and the shipped card's export settings."""
+    replay = build_steps(load_chain_recipe("recipes/chains/cpu-P-wide1-replay.toml"), "recipes/chains/cpu-P-wide1-replay.toml")
+    shipped = {s.name: s for s in build_steps(load_chain_recipe(SHIPPED), SHIPPED)}
+    data = [s for s in replay if s.kind == "generate"]
+    assert [s.output for s in data] == [f"data/cpu-128-{n}" for n in ("near", "approach", "cns", "default")]
+    assert all(s.argv == shipped[s.name].argv and s.recipe_hash == shipped[s.name].recipe_hash for s in data)
+    (fit,) = [s for s in replay if s.kind == "fit"]
+    assert fit.inputs[-1] == "policies/cpu-P-near-error-short-plane" and fit.output == "runs/cpu-P-wide1-replay"
+    theirs = load_train_recipe("recipes/train/cpu-P-wide1.toml").to_dict()
+    mine = load_train_recipe("recipes/train/cpu-P-wide1.toml", ["train.init_from=policies/cpu-P-near-error-short-plane"]).to_dict()
+    assert theirs["train"].pop("init_from") == "runs/export/cpu-P-near-error-short"
+    assert mine["train"].pop("init_from") == "policies/cpu-P-near-error-short-plane" and mine == theirs
+    final = shipped["export-cpu-P-wide1-plane"].argv
+    settings = final[final.index("--kalman"):final.index("--about")]
+    assert all(" ".join(settings) in " ".join(s.argv) for s in replay if s.kind == "export")
+    assert not set(s.output for s in replay if s.kind != "generate") & set(s.output for s in shipped.values())
+    assert main(["chain", "recipes/chains/cpu-P-wide1-replay.toml", "--dry-run"]) == 0
+    assert not (clean_clone / "runs").exists()
+
+
 def _recorded_hashes(node) -> set[str]:
     """Every recipe hash a card records: its own run's, its data's, its stages' and modules'."""
     if isinstance(node, dict):
