@@ -87,10 +87,23 @@ def output_digest(kind: str, output: str | Path) -> str | None:
 # ------------------------------------------------------------------------------ comparing two runs
 
 
-def reference_digests(ref: str | Path) -> tuple[dict[str, str], str]:
-    """The output digests another run of the chain recorded, by step name, and what they came
-    from. ``ref``: a policy folder (or its card.json) exported by the chain, or a chain's state
-    folder (``runs/chains/NAME`` of another checkout)."""
+@dataclass(frozen=True)
+class Reference:
+    """What another run of a chain recorded of its steps."""
+
+    digests: dict[str, str]
+    """Output digest by step name."""
+    source: str
+    """What they were read from, for the report."""
+    weights: dict[str, Path]
+    """Steps whose weights are at hand (the export that wrote a policy folder given as the
+    reference), so a difference can be measured, not only seen."""
+
+
+def reference_digests(ref: str | Path) -> Reference:
+    """The output digests another run of the chain recorded. ``ref``: a policy folder (or its
+    card.json) exported by the chain, or a chain's state folder (``runs/chains/NAME`` of
+    another checkout)."""
     p = Path(ref)
     card = p if p.is_file() else p / "card.json"
     if card.is_file():
@@ -100,15 +113,16 @@ def reference_digests(ref: str | Path) -> tuple[dict[str, str], str]:
             raise UserError(f"card.json is not readable JSON ({e})", card) from None
         found = {s["step"]: s["output_digest"] for s in steps if isinstance(s, dict) and s.get("output_digest")}
         # the export that wrote this folder: its weights are here, whatever the card recorded
-        here = card.resolve().parent
+        here, weights = card.resolve().parent, {}
         for s in steps:
             out = Path(s["out"]).parts if isinstance(s, dict) and s.get("kind") == "export" and s.get("out") else ()
             if out and here.parts[-len(out):] == out:
                 found.setdefault(s["step"], weights_digest(here))
+                weights[s["step"]] = here
         if not found:
             raise UserError("its card records no output digests (exported before they were recorded, or without --chain)",
                             card)
-        return found, f"the card {card}"
+        return Reference(found, f"the card {card}", weights)
     if (p / "steps").is_dir():
         found = {}
         for rec in sorted((p / "steps").glob("*.json")):
@@ -120,8 +134,29 @@ def reference_digests(ref: str | Path) -> tuple[dict[str, str], str]:
                 found[rec.stem] = r["output_digest"]
         if not found:
             raise UserError("no finished step with an output digest in steps/", p)
-        return found, f"the chain records in {p}"
+        return Reference(found, f"the chain records in {p}", {})
     raise UserError("neither a policy folder with card.json nor a chain state folder (runs/chains/NAME)", p)
+
+
+def weights_difference(mine: str | Path, theirs: str | Path) -> str:
+    """How two sets of weights differ: how many elements, by how much at most."""
+    from safetensors import safe_open
+
+    from cnstrain.checkpoint import model_file
+
+    with safe_open(str(model_file(mine)), framework="pt") as a, safe_open(str(model_file(theirs)), framework="pt") as b:
+        if sorted(a.keys()) != sorted(b.keys()):
+            return "other tensor names"
+        n = total = 0
+        worst = 0.0
+        for name in a.keys():
+            x, y = a.get_tensor(name), b.get_tensor(name)
+            if x.shape != y.shape or x.dtype != y.dtype:
+                return f"{name} has another shape or dtype"
+            d = (x.double() - y.double()).abs()
+            n, total = n + int((d > 0).sum()), total + d.numel()
+            worst = max(worst, float(d.max()) if d.numel() else 0.0)
+    return f"{n:,} of {total:,} elements ({100 * n / max(total, 1):.2g} %), by at most {worst:.2g}"
 
 
 @dataclass(frozen=True)
@@ -131,6 +166,8 @@ class Row:
     kind: str
     mine: str | None
     theirs: str | None
+    detail: str = ""
+    """How differing weights differ, where both are at hand."""
 
     @property
     def verdict(self) -> str:
@@ -143,8 +180,14 @@ class Row:
 
 def compare(steps, ref: str | Path) -> tuple[list[Row], str]:
     """Each step's output digest here (read from the outputs on disk) beside the reference's."""
-    theirs, source = reference_digests(ref)
-    return [Row(s.number, s.name, s.kind, output_digest(s.kind, s.output), theirs.get(s.name)) for s in steps], source
+    reference = reference_digests(ref)
+    rows = []
+    for s in steps:
+        mine, theirs = output_digest(s.kind, s.output), reference.digests.get(s.name)
+        at_hand = reference.weights.get(s.name)
+        detail = weights_difference(s.output, at_hand) if mine and theirs and mine != theirs and at_hand else ""
+        rows.append(Row(s.number, s.name, s.kind, mine, theirs, detail))
+    return rows, reference.source
 
 
 def comparison_report(rows: list[Row], source: str) -> str:
@@ -152,7 +195,7 @@ def comparison_report(rows: list[Row], source: str) -> str:
     lines = [f"compared with {source}", "", "| # | step | compares | here | there | |", "|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r.number} | {r.name} | {what[r.kind]} | {(r.mine or '-')[:12]} | {(r.theirs or '-')[:12]} "
-                     f"| {r.verdict} |")
+                     f"| {r.verdict}{f': {r.detail}' if r.detail else ''} |")
     differ = [r for r in rows if r.verdict == "differs"]
     equal = [r for r in rows if r.verdict == "equal"]
     lines.append("")

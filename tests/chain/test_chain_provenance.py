@@ -13,7 +13,7 @@ from safetensors.torch import save_file
 
 from cnsdata.errors import UserError
 from cnstrain.chain.provenance import (Row, comparison_report, dataset_digest, reference_digests, results_digest,
-                                       weights_digest)
+                                       weights_difference, weights_digest)
 
 
 def tensors(seed=0):
@@ -33,6 +33,21 @@ def test_weights_digest_reads_the_tensors_not_the_file(tmp_path):
                    {"d.steps": t["d.steps"].reshape(1, 3)}):
         save_file({**t, **change}, tmp_path / "changed.safetensors")
         assert weights_digest(tmp_path / "changed.safetensors") != weights_digest(tmp_path / "one.safetensors"), change
+
+
+def test_weights_difference_counts_the_elements_and_the_largest_change(tmp_path):
+    t = tensors()
+    save_file(t, tmp_path / "one.safetensors")
+    nudged = t["a.weight"].clone()
+    nudged[0, 0] += 0.5
+    nudged[3, 2] -= 0.125
+    save_file({**t, "a.weight": nudged}, tmp_path / "two.safetensors")
+    assert weights_difference(tmp_path / "one.safetensors", tmp_path / "two.safetensors") == \
+        "2 of 20 elements (10 %), by at most 0.5"
+    assert weights_difference(tmp_path / "one.safetensors", tmp_path / "one.safetensors").startswith("0 of 20")
+    save_file({**t, "b.bias": t["b.bias"].float()}, tmp_path / "three.safetensors")
+    assert weights_difference(tmp_path / "one.safetensors", tmp_path / "three.safetensors") == \
+        "b.bias has another shape or dtype"
 
 
 def test_results_digest_leaves_out_the_timings(tmp_path):
@@ -88,7 +103,7 @@ def test_a_reference_without_digests_is_one_line(tmp_path):
     with pytest.raises(UserError, match="no finished step"):
         reference_digests(tmp_path)
     (tmp_path / "steps/fit-x.json").write_text(json.dumps({"status": "done", "output_digest": "1" * 64}))
-    assert reference_digests(tmp_path)[0] == {"fit-x": "1" * 64}
+    assert reference_digests(tmp_path).digests == {"fit-x": "1" * 64}
 
 
 def test_the_report_names_the_first_step_that_differs():
