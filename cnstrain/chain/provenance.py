@@ -74,6 +74,8 @@ def results_digest(folder: str | Path) -> str:
 
 DIGESTS = {"generate": dataset_digest, "dagger": dataset_digest, "fit": weights_digest, "export": weights_digest,
            "eval": results_digest}
+COMPARES = {dataset_digest: "shards", weights_digest: "weights", results_digest: "episodes"}
+"""What a digest compares, for the report."""
 
 
 def output_digest(kind: str, output: str | Path) -> str | None:
@@ -191,7 +193,7 @@ def compare(steps, ref: str | Path) -> tuple[list[Row], str]:
 
 
 def comparison_report(rows: list[Row], source: str) -> str:
-    what = {"generate": "shards", "dagger": "shards", "fit": "weights", "export": "weights", "eval": "episodes"}
+    what = {kind: COMPARES[digest] for kind, digest in DIGESTS.items()}
     lines = [f"compared with {source}", "", "| # | step | compares | here | there | |", "|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r.number} | {r.name} | {what[r.kind]} | {(r.mine or '-')[:12]} | {(r.theirs or '-')[:12]} "
