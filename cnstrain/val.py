@@ -224,14 +224,59 @@ TILT_BINS_DEG = (0.0, 15.0, 30.0, 45.0, 60.0, 180.0)
 """``--bins``: edges of the tilt bins (angle between the optical axes, degrees)."""
 
 
+class SceneTraits:
+    """The scene traits (:func:`cnstrain.evaluate.metrics.scene_traits`) of a recipe's samples,
+    by (data source index, scene id), read from the scene specs its shards carry as attachments
+    (every shard of a source, once, when a sample of that source first asks; a shard in object
+    storage is read through a temporary file)."""
+
+    def __init__(self, recipe):
+        from cnsdata.storage import parse_storage_options
+
+        self.sources = [s.path for s in recipe.data.sources]
+        self.options = parse_storage_options(recipe.data.storage_options)
+        self._traits: dict[int, dict[str, dict]] = {}
+
+    def __call__(self, source: int, scene_id: str) -> dict | None:
+        if source not in self._traits:
+            self._traits[source] = self._read(self.sources[source], self.options)
+        return self._traits[source].get(scene_id)
+
+    @staticmethod
+    def _read(location, options: dict) -> dict[str, dict]:
+        import tempfile
+
+        from cnsdata.dataset.manifest import read_manifest, shard_rel
+        from cnsdata.dataset.shards import read_shard_info
+        from cnsdata.sim.scene import SceneSpec
+        from cnsdata.storage import open_root
+
+        from .evaluate.metrics import scene_traits
+
+        root, out = open_root(location, options), {}
+        for entry in read_manifest(root).shards:
+            if root.is_local:
+                scenes = read_shard_info(root.where(shard_rel(entry.name))).scenes
+            else:
+                with tempfile.NamedTemporaryFile(suffix=".mcap") as f:
+                    f.write(root.read_bytes(shard_rel(entry.name)))
+                    f.flush()
+                    scenes = read_shard_info(f.name).scenes
+            for scene_id, spec in scenes.items():
+                out[scene_id] = scene_traits(SceneSpec.from_dict(spec))
+        return out
+
+
 @torch.no_grad()
 def binned_table(model, recipe) -> dict:
     """Where matching breaks: on the validation batches, coarse match accuracy (the share of
     seen patches whose argmax lies within one patch of the truth, pooled over the bin's pairs)
     and the direction term, binned by the pair's relative in-plane rotation and by its tilt
     (:func:`cnsdata.geometry.roll_and_tilt` of the relative pose, which the label's inverse PBVS
-    gives back exactly). -> {"pairs", "roll": [rows], "tilt": [rows]}, a row per bin:
-    {"lo", "hi", "pairs", "match_acc", "dir"}."""
+    gives back exactly), and grouped by the scene's ground texture and its number of objects
+    (:class:`SceneTraits`). -> {"pairs", "roll": [rows], "tilt": [rows], "ground": [rows],
+    "objects": [rows]}, a row per bin: {"lo", "hi", "pairs", "match_acc", "dir"} ("name"
+    instead of "lo" and "hi" for the scene rows)."""
     import numpy as np
     import torch.nn.functional as F
 
@@ -242,8 +287,11 @@ def binned_table(model, recipe) -> dict:
     it = Streams(recipe, 0, 1).val_iter()
     if it is None:
         raise UserError("the recipe's data sources have no val samples")
+    from .evaluate.metrics import GROUND_KINDS, OBJECT_BINS, object_bin_label
+
     model.eval()
-    rolls, tilts, dirs, hits, seens = [], [], [], [], []
+    traits_of = SceneTraits(recipe)
+    rolls, tilts, dirs, hits, seens, grounds, objects = [], [], [], [], [], [], []
     for i, b in enumerate(it):
         if i >= recipe.train.val_batches:
             break
@@ -260,24 +308,34 @@ def binned_table(model, recipe) -> dict:
             roll, tilt = roll_and_tilt(inverse_pbvs(v)[:3, :3])
             rolls.append(abs(roll))
             tilts.append(tilt)
+        for source, scene_id in zip(b["source"].tolist(), b["scene_id"]):
+            t = traits_of(source, scene_id) or {"ground": "unknown", "objects": 0}
+            grounds.append(t["ground"])
+            objects.append(t["objects"])
     if not dirs:
         raise UserError("the recipe's data sources have no val samples")
     d = np.concatenate(dirs)
     h = np.concatenate(hits) if hits else None
     n = np.concatenate(seens) if seens else None
 
+    def row(m, **where):
+        acc = float(h[m].sum() / n[m].sum()) if h is not None and n[m].sum() else float("nan")
+        return {**where, "pairs": int(m.sum()), "match_acc": acc, "dir": float(d[m].mean()) if m.any() else float("nan")}
+
     def rows(values, edges):
         values = np.asarray(values)
         out = []
         for k, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
             last = k == len(edges) - 2
-            m = (values >= lo) & ((values <= hi) if last else (values < hi))
-            acc = float(h[m].sum() / n[m].sum()) if h is not None and n[m].sum() else float("nan")
-            out.append({"lo": lo, "hi": hi, "pairs": int(m.sum()), "match_acc": acc,
-                        "dir": float(d[m].mean()) if m.any() else float("nan")})
+            out.append(row((values >= lo) & ((values <= hi) if last else (values < hi)), lo=lo, hi=hi))
         return out
 
-    return {"pairs": int(len(d)), "roll": rows(rolls, ROLL_BINS_DEG), "tilt": rows(tilts, TILT_BINS_DEG)}
+    g, o = np.asarray(grounds), np.asarray(objects)
+    kinds = [k for k in GROUND_KINDS + ("unknown",) if (g == k).any()]
+    return {"pairs": int(len(d)), "roll": rows(rolls, ROLL_BINS_DEG), "tilt": rows(tilts, TILT_BINS_DEG),
+            "ground": [row(g == k, name=k) for k in kinds],
+            "objects": [row((o >= lo) if hi is None else (o >= lo) & (o <= hi), name=object_bin_label(lo, hi))
+                        for lo, hi in OBJECT_BINS]}
 
 
 def configure_parser(p) -> None:
@@ -297,7 +355,7 @@ def configure_parser(p) -> None:
                         "swapped for the exact ones (what limits it)")
     p.add_argument("--bins", action="store_true",
                    help="also the coarse match accuracy and the direction term binned by the pairs' in-plane "
-                        "rotation and tilt (where matching breaks)")
+                        "rotation and tilt, and by the scene's ground texture and objects (where matching breaks)")
     p.add_argument("--json", action="store_true", help="one JSON object per line")
 
 
@@ -339,6 +397,10 @@ def run(args) -> int:
                     for r in t[key]:
                         print(f"    {r['lo']:5.0f}-{r['hi']:<5.0f} deg  {r['pairs']:4d} pairs  match accuracy "
                               f"{r['match_acc']:.3f}  dir {r['dir']:.4f}")
+                for key, title in (("ground", "ground texture"), ("objects", "objects in the scene")):
+                    print(f"  by {title}:")
+                    for r in t[key]:
+                        print(f"    {r['name']:>11}  {r['pairs']:4d} pairs  match accuracy {r['match_acc']:.3f}  dir {r['dir']:.4f}")
             if "match_oracle" in row:
                 m = row["match_oracle"]
                 print(f"  match oracle on {m['pairs']} pairs: out of reach {m['out_of_reach_share_of_seen']:.3f} of seen, "

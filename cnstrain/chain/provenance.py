@@ -12,7 +12,9 @@ the output digests tell whether, and at which step, their results part:
   bytes; not the file, whose header could be written in another order);
 - an exported policy (export): the tensors of its ``model.safetensors``;
 - an evaluation (eval): its episodes' outcomes as ``results.json`` lists them, without the
-  wall-clock fields (``act_seconds``), which differ from run to run.
+  wall-clock fields (``act_seconds``), which differ from run to run, and without the scene
+  traits (``ground``, ``objects``), which the benchmark gives, not the run (and which results
+  written before 2026-12-24 do not carry).
 
 The runner records a step's digest when it finishes (``runs/chains/NAME/steps/STEP.json``);
 ``cnstrain export --chain`` copies the digests of the steps done so far into the card, so a
@@ -31,6 +33,8 @@ from cnsdata.errors import UserError
 
 WALL_CLOCK_FIELDS = ("act_seconds",)
 """Episode fields of results.json that are timings, not outcomes."""
+SCENE_FIELDS = ("ground", "objects")
+"""Episode fields of results.json that describe the benchmark's scene, not the run's outcome."""
 
 
 def _sha(obj) -> str:
@@ -69,7 +73,7 @@ def results_digest(folder: str | Path) -> str:
         episodes = json.loads(p.read_text())["episodes"]
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise UserError(f"not a readable cnstrain eval results.json ({e})", p) from None
-    return _sha([{k: v for k, v in ep.items() if k not in WALL_CLOCK_FIELDS} for ep in episodes])
+    return _sha([{k: v for k, v in ep.items() if k not in WALL_CLOCK_FIELDS + SCENE_FIELDS} for ep in episodes])
 
 
 DIGESTS = {"generate": dataset_digest, "dagger": dataset_digest, "fit": weights_digest, "export": weights_digest,

@@ -195,6 +195,8 @@ class ShardStream(IterableDataset):
                                                          patch lands in the desired image,
                                                          desired patch units, NaN: not seen
     sample_id, split    list[str]                        as stored
+    scene_id            list[str]                        as stored: the scene spec is the
+                                                         shard's attachment scenes/ID.json
     epoch               int                              epoch of the batch
     block               tuple[int, int]                  local [begin, end) positions covered
     skipped             int                              positions of the block skipped (corrupt)

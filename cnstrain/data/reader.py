@@ -250,6 +250,7 @@ class SlotReader:
             "source": np.array([it[0].source for _p, it in present], dtype=np.int64),
             "position": np.array([p for p, _it in present], dtype=np.int64),
             "sample_id": [r["sample_id"] for r in recs],
+            "scene_id": [r.get("scene_id", "") for r in recs],
             "split": [r["split"] for r in recs],
             "epoch": self.epoch,
             "block": (begin, stop),

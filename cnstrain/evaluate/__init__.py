@@ -6,6 +6,7 @@
     cnstrain eval --build recipes/bench/*.toml --out manifests/benchmarks   # (re)build manifests
     cnstrain eval --table DIR [DIR ...]                         # one paper-format table
     cnstrain eval --table results/*/* --by-set                  # a row a policy, a column a set
+    cnstrain eval --table results/*/* --by-scene                # a row a policy, by ground texture and objects
 
 POLICY is a baseline name (pbvs-oracle, canonical-oracle, sift-pbvs, orb-pbvs, sift-ibvs,
 orb-ibvs), a training run directory, a checkpoint folder or a model.safetensors file. BENCH is
@@ -73,6 +74,9 @@ def configure_parser(p) -> None:
     p.add_argument("--table", nargs="+", metavar="DIR", help="print one table of several eval output directories")
     p.add_argument("--by-set", action="store_true",
                    help="with --table: one row a policy, one column a benchmark set (every committed manifest)")
+    p.add_argument("--by-scene", action="store_true",
+                   help="with --table: one row a policy, its episodes pooled over the folders given: successes "
+                        "by ground texture and by the number of objects in the scene")
 
 
 def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path | None = None, workers: int = 2,
@@ -111,11 +115,16 @@ def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path 
 
 
 def run(args) -> int:
-    from .report import combined_table, pm, sets_table, sr_text
+    from .report import combined_table, pm, scene_table, sets_table, sr_text
 
+    if args.by_set and args.by_scene:
+        raise UserError("--by-set and --by-scene are two tables: give one")
+    if (args.by_set or args.by_scene) and not args.table:
+        raise UserError("--by-set and --by-scene go with --table DIR [DIR ...]")
     if args.table:
         sets = sorted(p.stem for p in DEFAULT_MANIFEST_DIR.glob("*.json"))
-        print(sets_table(args.table, sets) if args.by_set else combined_table(args.table), end="")
+        print(sets_table(args.table, sets) if args.by_set else scene_table(args.table) if args.by_scene
+              else combined_table(args.table), end="")
         return 0
     if args.build:
         if not args.out:

@@ -44,6 +44,45 @@ def success_by_initial_re(records: list[dict]) -> list[dict]:
     return rows
 
 
+GROUND_KINDS = ("noise", "checker", "stripes", "gradient", "blobs", "cells", "image", "flat")
+"""What ``scene_traits`` calls a ground: its procedural pattern (cnsdata.sim.textures.PATTERNS),
+"image" for any image file, "flat" for no texture; in this order in the tables."""
+OBJECT_BINS = ((1, 1), (2, 3), (4, None))
+"""Bins of the number of objects in a scene for ``success_by_scene`` (inclusive; None: no top)."""
+
+
+def scene_traits(spec) -> dict:
+    """What a scene (cnsdata.sim.scene.SceneSpec) offers a matcher, for breaking results down:
+    {"ground": one of GROUND_KINDS, "objects": how many objects stand on it}. A periodic ground
+    (checker, stripes) under a single object leaves few patches that only one place matches."""
+    t = spec.ground.texture
+    ground = "flat" if t is None else (t.pattern if t.kind == "procedural" else "image")
+    return {"ground": ground, "objects": len(spec.objects)}
+
+
+def object_bin_label(lo: int, hi: int | None) -> str:
+    return f"{lo}+" if hi is None else (str(lo) if lo == hi else f"{lo}-{hi}")
+
+
+def success_by_scene(records: list[dict]) -> dict | None:
+    """Successes by the episodes' scene traits (the ``ground`` and ``objects`` fields of
+    :func:`scene_traits`): {"ground": [{"name", "successes", "episodes"}] for each kind present,
+    in GROUND_KINDS order; "objects": the same for each OBJECT_BINS bin}. None when a record
+    lacks the traits (results written before they were recorded)."""
+    if not records or any("ground" not in r or "objects" not in r for r in records):
+        return None
+
+    def row(name, inside):
+        return {"name": name, "successes": sum(1 for r in inside if r["success"]), "episodes": len(inside)}
+
+    kinds = [k for k in GROUND_KINDS if any(r["ground"] == k for r in records)]
+    kinds += sorted({r["ground"] for r in records} - set(kinds))  # a kind this list does not know
+    ground = [row(k, [r for r in records if r["ground"] == k]) for k in kinds]
+    objects = [row(object_bin_label(lo, hi), [r for r in records if r["objects"] >= lo and (hi is None or r["objects"] <= hi)])
+               for lo, hi in OBJECT_BINS]
+    return {"ground": ground, "objects": objects}
+
+
 def summarise(records: list[dict]) -> dict:
     """The summary of per-episode records (see :meth:`EpisodeResult.record`)."""
     n = len(records)
@@ -72,4 +111,5 @@ def summarise(records: list[dict]) -> dict:
         "stop_reasons": dict(sorted(reasons.items())),
         "below_ground": reasons.get("below_ground", 0),
         "success_by_initial_re": success_by_initial_re(records),
+        **({} if (scenes := success_by_scene(records)) is None else {"success_by_scene": scenes}),
     }

@@ -10,7 +10,7 @@ import numpy as np
 from cnsdata.errors import UserError
 
 from .loop import EpisodeResult
-from .metrics import success_by_initial_re, summarise
+from .metrics import GROUND_KINDS, OBJECT_BINS, object_bin_label, scene_traits, success_by_initial_re, success_by_scene, summarise
 
 RESULTS_VERSION = 1
 
@@ -30,7 +30,8 @@ def sr_text(s: dict) -> str:
 def build_results(label: str, policy: str, bench, results: list[EpisodeResult], options: dict, loop=None) -> dict:
     loop = loop or bench.recipe.loop
     dt = loop.dt
-    records = [dict(r.record(), dt=dt) for r in results]
+    traits = {e.index: scene_traits(e.spec) for e in bench.episodes}
+    records = [dict(r.record(), dt=dt, **traits[r.index]) for r in results]
     return {"version": RESULTS_VERSION, "label": label, "policy": policy, "options": options,
             "bench": {"name": bench.name, "description": bench.recipe.description, "source": bench.source,
                       "recipe_hash": bench.recipe.hash},
@@ -64,6 +65,7 @@ def results_markdown(res: dict) -> str:
              "Successes by initial rotation error: "
              + ", ".join(f"{b['lo']:.0f}-{b['hi']:.0f} deg {b['successes']}/{b['episodes']}"
                          for b in success_by_initial_re(res["episodes"])) + ".\n\n",
+             scene_line(success_by_scene(res["episodes"])),
              "| episode | success | stop | steps | TE (mm) | RE (deg) | initial TE (mm) | initial RE (deg) | d* (m) |\n",
              "|---|---|---|---|---|---|---|---|---|\n"]
     for r in res["episodes"]:
@@ -72,6 +74,18 @@ def results_markdown(res: dict) -> str:
                      f"| {r['d_star']:.3f} |\n")
     lines.append("\n![camera paths](trajectories-3d.png)\n\n![errors](errors.png)\n")
     return "".join(lines)
+
+
+def scene_line(scenes: dict | None) -> str:
+    """results.md's line of successes by ground texture and by number of objects ('' without
+    the scene traits)."""
+    if scenes is None:
+        return ""
+
+    def part(rows):
+        return ", ".join(f"{r['name']} {r['successes']}/{r['episodes']}" for r in rows if r["episodes"])
+
+    return f"Successes by ground texture: {part(scenes['ground'])}; by objects in the scene: {part(scenes['objects'])}.\n\n"
 
 
 def plot_trajectories(results: list[EpisodeResult], bench, path: Path, max_paths: int = 6) -> None:
@@ -240,4 +254,49 @@ def sets_table(dirs: list[str], sets: list[str]) -> str:
         cells = [result_cell(next((e for e in entries if e["label"] == lab and e["bench"] == c), None), units=False)
                  for c in cols]
         rows.append(f"| {lab} | " + " | ".join(cells) + " |\n")
+    return "".join(rows)
+
+
+def scene_records(res: dict, d: str | Path) -> list[dict]:
+    """The episodes of a results.json with their scene traits (:func:`scene_traits`): as
+    recorded, or, for results written before the traits were, read from the benchmark manifest
+    the results name (the path they give, else the committed manifest of that name), when its
+    recipe hash is theirs."""
+    from .bench import DEFAULT_MANIFEST_DIR, read_manifest
+
+    episodes = res["episodes"]
+    if all("ground" in r and "objects" in r for r in episodes):
+        return episodes
+    src = Path(res["bench"].get("source", ""))
+    for cand in ([src, DEFAULT_MANIFEST_DIR / src.name] if src.suffix == ".json" else []):
+        if not cand.is_file():
+            continue
+        bench = read_manifest(cand)
+        traits = {e.index: scene_traits(e.spec) for e in bench.episodes}
+        if bench.recipe.hash == res["bench"].get("recipe_hash") and all(r["index"] in traits for r in episodes):
+            return [dict(r, **traits[r["index"]]) for r in episodes]
+    raise UserError("no scene traits in results.json (written before they were recorded), and the benchmark "
+                    f"manifest it names ({src}) is not here with its recipe hash; run the eval again", Path(d) / "results.json")
+
+
+def scene_table(dirs: list[str]) -> str:
+    """One row a policy (label), its episodes pooled over the eval output directories given
+    (several sets, or several draws under one label): successes of episodes by ground texture
+    and by the number of objects in the scene (:func:`success_by_scene`), '-' where none."""
+    pooled: dict[str, list[dict]] = {}
+    for d in dirs:
+        res = read_results(d)
+        pooled.setdefault(res["label"], []).extend(scene_records(res, d))
+    tables = {lab: success_by_scene(recs) for lab, recs in pooled.items()}
+    kinds = [k for k in GROUND_KINDS if any(r["name"] == k and r["episodes"] for t in tables.values() for r in t["ground"])]
+    kinds += sorted({r["name"] for t in tables.values() for r in t["ground"]} - set(kinds) - set(GROUND_KINDS))
+    bins = [object_bin_label(lo, hi) for lo, hi in OBJECT_BINS]
+    rows = ["| policy | episodes | " + " | ".join(f"ground `{k}`" for k in kinds) + " | "
+            + " | ".join(f"{b} object{'' if b == '1' else 's'}" for b in bins) + " |\n",
+            "|---|---|" + "---|" * (len(kinds) + len(bins)) + "\n"]
+    for lab, t in tables.items():
+        cell = {("g", r["name"]): r for r in t["ground"]} | {("o", r["name"]): r for r in t["objects"]}
+        cells = [cell.get(("g", k)) for k in kinds] + [cell.get(("o", b)) for b in bins]
+        text = ["-" if not c or not c["episodes"] else f"{c['successes']}/{c['episodes']}" for c in cells]
+        rows.append(f"| {lab} | {len(pooled[lab])} | " + " | ".join(text) + " |\n")
     return "".join(rows)

@@ -50,7 +50,7 @@ def test_weights_difference_counts_the_elements_and_the_largest_change(tmp_path)
         "b.bias has another shape or dtype"
 
 
-def test_results_digest_leaves_out_the_timings(tmp_path):
+def test_results_digest_leaves_out_the_timings_and_the_scene_traits(tmp_path):
     episodes = [{"index": 0, "success": True, "steps": 120, "te_mm": 1.25, "act_seconds": 3.5},
                 {"index": 1, "success": False, "steps": 600, "te_mm": 212.0, "act_seconds": 19.0}]
 
@@ -62,6 +62,8 @@ def test_results_digest_leaves_out_the_timings(tmp_path):
 
     base = digest(episodes)
     assert digest([{**e, "act_seconds": 2 * e["act_seconds"]} for e in episodes], loop={"fps": 17}) == base
+    # the benchmark's scene traits, which results written before 2026-12-24 lack
+    assert digest([{**e, "ground": "checker", "objects": 2} for e in episodes]) == base
     assert digest([episodes[0], {**episodes[1], "te_mm": 212.00000001}]) != base
     assert digest(episodes[::-1]) != base
     (tmp_path / "broken").mkdir()

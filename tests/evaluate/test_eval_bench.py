@@ -13,7 +13,7 @@ from cnsdata.geometry import invert_pose
 from cnsdata.sim.sampling import center_in_view
 from cnstrain.evaluate.bench import (BenchCamera, BenchRecipe, build_benchmark, load_bench_recipe, load_benchmark,
                                      manifest_text, read_manifest, write_manifest)
-from cnstrain.evaluate.metrics import summarise, wilson_interval
+from cnstrain.evaluate.metrics import scene_traits, success_by_scene, summarise, wilson_interval
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -96,6 +96,35 @@ def test_summary_counts_below_ground_and_bins_successes_by_initial_rotation():
     s = summarise(recs)
     assert s["below_ground"] == 2 and s["stop_reasons"]["below_ground"] == 2
     assert [(b["successes"], b["episodes"]) for b in s["success_by_initial_re"]] == [(1, 1), (1, 1), (1, 2), (0, 1)]
+
+
+def test_successes_by_scene_count_each_ground_and_object_bin():
+    recs = [dict(success=ok, ground=g, objects=n) for ok, g, n in
+            [(True, "noise", 1), (False, "checker", 1), (True, "checker", 3), (False, "image", 6), (True, "flat", 2),
+             (True, "checker", 4), (False, "stripes", 2)]]
+    t = success_by_scene(recs)
+    assert [(r["name"], r["successes"], r["episodes"]) for r in t["ground"]] == [
+        ("noise", 1, 1), ("checker", 2, 3), ("stripes", 0, 1), ("image", 0, 1), ("flat", 1, 1)]
+    assert [(r["name"], r["successes"], r["episodes"]) for r in t["objects"]] == [("1", 1, 2), ("2-3", 2, 3), ("4+", 1, 2)]
+    assert sum(r["episodes"] for r in t["ground"]) == sum(r["episodes"] for r in t["objects"]) == len(recs)
+    assert summarise([dict(r, te_mm=1.0, re_deg=1.0, steps=10, act_seconds=0.1, failed_steps=0, stop_reason="converged")
+                      for r in recs])["success_by_scene"] == t
+    assert success_by_scene(recs + [dict(success=True)]) is None  # results written before the traits
+
+
+def test_scene_traits_of_the_committed_sets_as_their_manifests_spell_them():
+    """Read from the manifests' JSON as written: a procedural ground is named by its pattern,
+    an image file is 'image', the textureless set's grounds are 'flat'."""
+    for name, want in (("sim-v1-cns", None), ("sim-v1-textureless", "flat")):
+        path = ROOT / "manifests" / "benchmarks" / f"{name}.json"
+        raw = json.loads(path.read_text())["episodes"]
+        traits = [scene_traits(e.spec) for e in read_manifest(path).episodes]
+        for d, t in zip(raw, traits, strict=True):
+            tex = d["scene"]["ground"]["texture"]
+            ground = "flat" if tex is None else tex["pattern"] if tex["kind"] == "procedural" else "image"
+            assert t == {"ground": want or ground, "objects": len(d["scene"]["objects"])}
+        if want is None:  # cns episodes 0 and 4: a checker ground under six objects, an image under one
+            assert traits[0] == {"ground": "checker", "objects": 6} and traits[4] == {"ground": "image", "objects": 1}
 
 
 @pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "recipes" / "bench").glob("*.toml")

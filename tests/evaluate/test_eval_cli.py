@@ -53,6 +53,30 @@ def test_eval_writes_results_and_is_independent_of_workers(manifest, tmp_path, c
     assert head == "| policy | " + " | ".join(f"`{c}`" for c in committed + ["t-cli"]) + " |"
     te, re = res["summary"]["te_mm"]["success"]["mean"], res["summary"]["re_deg"]["success"]["mean"]
     assert row == "| pbvs-oracle | " + "not run | " * len(committed) + f"2/2, {te:.2f}, {re:.2f} |"
+    # By scene: the episodes' grounds and object counts as the manifest's own scenes give them.
+    scenes = [json.loads(manifest.read_text())["episodes"][r["index"]]["scene"] for r in res["episodes"]]
+    assert [(r["ground"], r["objects"]) for r in res["episodes"]] == [
+        ("flat" if (t := sc["ground"]["texture"]) is None else t["pattern"] if t["kind"] == "procedural" else "image",
+         len(sc["objects"])) for sc in scenes]
+    assert main(["eval", "--table", str(out), "--by-scene"]) == 0
+    by_scene = capsys.readouterr().out
+    assert by_scene.splitlines()[2].startswith("| pbvs-oracle | 2 | ")
+    cells = by_scene.splitlines()[2].removesuffix(" |").split(" | ")[2:]  # each episode once by ground, once by objects
+    assert sum(int(c.split("/")[1]) for c in cells if c != "-") == 2 * 2
+    # results written before the traits were recorded read them from the manifest they name ...
+    old = tmp_path / "old"
+    old.mkdir()
+    stripped = dict(res, episodes=[{k: v for k, v in r.items() if k not in ("ground", "objects")} for r in res["episodes"]])
+    (old / "results.json").write_text(json.dumps(stripped))
+    assert main(["eval", "--table", str(old), "--by-scene"]) == 0
+    assert capsys.readouterr().out == by_scene
+    # ... and say so in one line where it is not there
+    (old / "results.json").write_text(json.dumps(dict(stripped, bench=dict(res["bench"], source="gone/t-elsewhere.json"))))
+    assert main(["eval", "--table", str(old), "--by-scene"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "no scene traits" in err and "results.json" in err and "\n" not in err
+    assert main(["eval", "--table", str(out), "--by-scene", "--by-set"]) == 2
+    assert "give one" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("argv, message", [

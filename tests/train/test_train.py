@@ -524,6 +524,35 @@ def test_binned_table_partitions_the_validation_pairs(depth_dataset):
     assert one["pairs"] == got["pairs"] and one["match_acc"] == pytest.approx(ref["val_match_acc"], abs=1e-9)
 
 
+
+def test_binned_table_groups_the_validation_pairs_by_their_scenes(depth_dataset):
+    """cnstrain val --bins by scene: the pairs grouped by ground texture and by objects are the
+    val samples of the shards, counted from the scene specs the shards carry (read here by
+    cnsdata's own shard reader); each pair once in each grouping."""
+    from collections import Counter
+
+    from cnsdata.dataset.shards import read_shard, read_shard_info
+    from cnstrain.model import CNSNet
+    from cnstrain.val import binned_table
+
+    recipe = load_train_recipe(TINY_P, overrides(depth_dataset, "train.val_batches=1000", "data.matches=true"))
+    torch.manual_seed(0)
+    got = binned_table(CNSNet(recipe.model).eval(), recipe)
+    grounds, objects = Counter(), Counter()
+    for shard in sorted((depth_dataset / "shards").glob("*.mcap")):
+        specs = read_shard_info(shard).scenes
+        for sample in read_shard(shard, decode_images=False):
+            if sample.split == "val":
+                spec = specs[sample.scene_id]
+                tex = spec["ground"]["texture"]
+                grounds["flat" if tex is None else tex["pattern"] if tex["kind"] == "procedural" else "image"] += 1
+                n = len(spec["objects"])
+                objects["1" if n == 1 else "2-3" if n <= 3 else "4+"] += 1
+    assert got["pairs"] == sum(grounds.values()) > 0
+    assert {r["name"]: r["pairs"] for r in got["ground"]} == dict(grounds)
+    assert {r["name"]: r["pairs"] for r in got["objects"] if r["pairs"]} == dict(objects)
+
+
 def test_derotate_trains_and_validates_on_the_rolled_pairs(depth_dataset, tmp_path):
     """train.derotate: every batch the network sees (training and validation) is the batch with
     each desired camera rolled by its pair's quarter turn (turn_desired of turns_from_labels),
