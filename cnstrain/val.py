@@ -226,45 +226,55 @@ TILT_BINS_DEG = (0.0, 15.0, 30.0, 45.0, 60.0, 180.0)
 
 class SceneTraits:
     """The scene traits (:func:`cnstrain.evaluate.metrics.scene_traits`) of a recipe's samples,
-    by (data source index, scene id), read from the scene specs its shards carry as attachments
-    (every shard of a source, once, when a sample of that source first asks; a shard in object
-    storage is read through a temporary file)."""
+    read from the scene specs their shards carry as attachments: a sample (data source index,
+    dataset index, scene id) asks the shard that holds it, which is read once (its summary and
+    attachments; a shard in object storage is fetched into a temporary file)."""
 
     def __init__(self, recipe):
         from cnsdata.storage import parse_storage_options
 
         self.sources = [s.path for s in recipe.data.sources]
         self.options = parse_storage_options(recipe.data.storage_options)
-        self._traits: dict[int, dict[str, dict]] = {}
+        self._shards: dict[int, tuple] = {}  # source -> (root, first indices, entries)
+        self._read: dict[tuple[int, str], dict[str, dict]] = {}  # (source, shard name) -> traits by scene id
 
-    def __call__(self, source: int, scene_id: str) -> dict | None:
-        if source not in self._traits:
-            self._traits[source] = self._read(self.sources[source], self.options)
-        return self._traits[source].get(scene_id)
+    def __call__(self, source: int, index: int, scene_id: str) -> dict | None:
+        import bisect
+
+        from cnsdata.dataset.manifest import read_manifest
+        from cnsdata.storage import open_root
+
+        if source not in self._shards:
+            root = open_root(self.sources[source], self.options)
+            entries = sorted(read_manifest(root).shards, key=lambda e: e.first_index)
+            self._shards[source] = (root, [e.first_index for e in entries], entries)
+        root, firsts, entries = self._shards[source]
+        k = bisect.bisect_right(firsts, index) - 1
+        if k < 0 or index >= entries[k].first_index + entries[k].samples:
+            return None
+        key = (source, entries[k].name)
+        if key not in self._read:
+            self._read[key] = self._scenes(root, entries[k].name)
+        return self._read[key].get(scene_id)
 
     @staticmethod
-    def _read(location, options: dict) -> dict[str, dict]:
+    def _scenes(root, name: str) -> dict[str, dict]:
         import tempfile
 
-        from cnsdata.dataset.manifest import read_manifest, shard_rel
+        from cnsdata.dataset.manifest import shard_rel
         from cnsdata.dataset.shards import read_shard_info
         from cnsdata.sim.scene import SceneSpec
-        from cnsdata.storage import open_root
 
         from .evaluate.metrics import scene_traits
 
-        root, out = open_root(location, options), {}
-        for entry in read_manifest(root).shards:
-            if root.is_local:
-                scenes = read_shard_info(root.where(shard_rel(entry.name))).scenes
-            else:
-                with tempfile.NamedTemporaryFile(suffix=".mcap") as f:
-                    f.write(root.read_bytes(shard_rel(entry.name)))
-                    f.flush()
-                    scenes = read_shard_info(f.name).scenes
-            for scene_id, spec in scenes.items():
-                out[scene_id] = scene_traits(SceneSpec.from_dict(spec))
-        return out
+        if root.is_local:
+            scenes = read_shard_info(root.where(shard_rel(name))).scenes
+        else:
+            with tempfile.NamedTemporaryFile(suffix=".mcap") as f:
+                f.write(root.read_bytes(shard_rel(name)))
+                f.flush()
+                scenes = read_shard_info(f.name).scenes
+        return {scene_id: scene_traits(SceneSpec.from_dict(spec)) for scene_id, spec in scenes.items()}
 
 
 @torch.no_grad()
@@ -308,8 +318,8 @@ def binned_table(model, recipe) -> dict:
             roll, tilt = roll_and_tilt(inverse_pbvs(v)[:3, :3])
             rolls.append(abs(roll))
             tilts.append(tilt)
-        for source, scene_id in zip(b["source"].tolist(), b["scene_id"]):
-            t = traits_of(source, scene_id) or {"ground": "unknown", "objects": 0}
+        for source, index, scene_id in zip(b["source"].tolist(), b["index"].tolist(), b["scene_id"]):
+            t = traits_of(source, index, scene_id) or {"ground": "unknown", "objects": 0}
             grounds.append(t["ground"])
             objects.append(t["objects"])
     if not dirs:

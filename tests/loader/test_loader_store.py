@@ -124,3 +124,22 @@ def test_a_damaged_object_is_a_corrupt_shard_naming_its_url(s3, tiny_dataset, tm
     with pytest.warns(RuntimeWarning, match="shard-00001"):
         ids = [i for b in skipping for i in b["sample_id"]]
     assert len(ids) == 24 and skipping.stats["corrupt_shards"] == 1
+
+
+def test_val_scene_traits_read_from_the_store_are_the_local_ones(remote, tiny_dataset):
+    """cnstrain val --bins by scene on a source in the store: each sample's scene traits, read
+    from the scene specs of the shard that holds it (fetched), are those of the local copy."""
+    from types import SimpleNamespace
+
+    from cnsdata.dataset.shards import read_shard
+    from cnstrain.val import SceneTraits
+
+    def traits(location):
+        return SceneTraits(SimpleNamespace(data=SimpleNamespace(sources=[SimpleNamespace(path=str(location))],
+                                                                storage_options=())))
+
+    local, store = traits(tiny_dataset), traits(remote)
+    samples = [s for p in sorted((tiny_dataset / "shards").glob("*.mcap")) for s in read_shard(p, decode_images=False)]
+    got = [store(0, s.index, s.scene_id) for s in samples]
+    assert got == [local(0, s.index, s.scene_id) for s in samples] and all(g is not None for g in got)
+    assert store(0, 10_000, samples[0].scene_id) is None  # an index no shard holds
