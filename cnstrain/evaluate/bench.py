@@ -188,6 +188,10 @@ class Benchmark:
     recipe: BenchRecipe
     episodes: list[Episode]
     source: str = ""
+    """Where it was read from: a manifest's path, or a bench recipe's (then ``sets``)."""
+    sets: tuple[str, ...] = ()
+    """The ``--set`` overrides of the recipe it was built from (with ``source``, enough to build
+    the same episodes again: their recipe hash says so)."""
 
     @property
     def name(self) -> str:
@@ -306,4 +310,4 @@ def load_benchmark(path: str | Path, manifest_dir: str | Path | None = DEFAULT_M
                 bench = None
             if bench is not None and bench.recipe.hash == recipe.hash:
                 return bench
-    return build_benchmark(recipe, progress=progress)
+    return dataclasses.replace(build_benchmark(recipe, progress=progress), source=str(path), sets=tuple(sets))

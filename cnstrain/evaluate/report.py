@@ -34,7 +34,7 @@ def build_results(label: str, policy: str, bench, results: list[EpisodeResult], 
     records = [dict(r.record(), dt=dt, **traits[r.index]) for r in results]
     return {"version": RESULTS_VERSION, "label": label, "policy": policy, "options": options,
             "bench": {"name": bench.name, "description": bench.recipe.description, "source": bench.source,
-                      "recipe_hash": bench.recipe.hash},
+                      "recipe_hash": bench.recipe.hash, **({"sets": list(bench.sets)} if bench.sets else {})},
             "loop": {k: getattr(loop, k) for k in loop.__dataclass_fields__},
             "summary": summarise(records), "episodes": records}
 
@@ -259,24 +259,31 @@ def sets_table(dirs: list[str], sets: list[str]) -> str:
 
 def scene_records(res: dict, d: str | Path) -> list[dict]:
     """The episodes of a results.json with their scene traits (:func:`scene_traits`): as
-    recorded, or, for results written before the traits were, read from the benchmark manifest
-    the results name (the path they give, else the committed manifest of that name), when its
-    recipe hash is theirs."""
-    from .bench import DEFAULT_MANIFEST_DIR, read_manifest
+    recorded, or, for results written before the traits were, from the benchmark the results
+    name (a manifest: the path they give, else the committed manifest of that name; a bench
+    recipe: built again with the ``--set`` overrides they record), when its recipe hash is
+    theirs."""
+    from .bench import DEFAULT_MANIFEST_DIR, load_benchmark, read_manifest
 
     episodes = res["episodes"]
     if all("ground" in r and "objects" in r for r in episodes):
         return episodes
     src = Path(res["bench"].get("source", ""))
-    for cand in ([src, DEFAULT_MANIFEST_DIR / src.name] if src.suffix == ".json" else []):
-        if not cand.is_file():
+    cands = []
+    if src.suffix == ".json":
+        cands = [lambda: read_manifest(src), lambda: read_manifest(DEFAULT_MANIFEST_DIR / src.name)]
+    elif src.suffix == ".toml":
+        cands = [lambda: load_benchmark(src, sets=res["bench"].get("sets", ()))]
+    for load in cands:
+        try:
+            bench = load()
+        except UserError:
             continue
-        bench = read_manifest(cand)
         traits = {e.index: scene_traits(e.spec) for e in bench.episodes}
         if bench.recipe.hash == res["bench"].get("recipe_hash") and all(r["index"] in traits for r in episodes):
             return [dict(r, **traits[r["index"]]) for r in episodes]
     raise UserError("no scene traits in results.json (written before they were recorded), and the benchmark "
-                    f"manifest it names ({src}) is not here with its recipe hash; run the eval again", Path(d) / "results.json")
+                    f"it names ({src}) is not here with its recipe hash; run the eval again", Path(d) / "results.json")
 
 
 def scene_table(dirs: list[str]) -> str:

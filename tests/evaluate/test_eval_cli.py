@@ -186,3 +186,27 @@ def test_an_exported_policys_card_settings_apply_unless_overridden(tmp_path, cap
     assert "--kalman-q must be positive" in err[3]
     assert "--unsure-steps must be at least 1" in err[4]
     assert not (tmp_path / "o").exists()
+
+
+def test_results_of_a_recipe_with_overrides_name_them_and_rebuild_their_scenes(tmp_path, capsys):
+    """A bench recipe run with --set: results.json names the recipe and the overrides, and
+    --by-scene on those results without their scene fields builds the same episodes again."""
+    recipe = tmp_path / "t-sets.toml"
+    recipe.write_text('name = "t-sets"\nseed = 1\nepisodes = 2\n[camera]\nwidth = 64\nheight = 64\n')
+    out = tmp_path / "run"
+    assert main(["eval", "--policy", "pbvs-oracle", "--bench", str(recipe), "--set", "seed=5", "--out", str(out),
+                 "--workers", "1", "--no-progress", "--no-plots"]) == 0
+    capsys.readouterr()
+    res = json.loads((out / "results.json").read_text())
+    assert res["bench"]["source"] == str(recipe) and res["bench"]["sets"] == ["seed=5"]
+    assert main(["eval", "--table", str(out), "--by-scene"]) == 0
+    table = capsys.readouterr().out
+    (out / "results.json").write_text(json.dumps(dict(res, episodes=[
+        {k: v for k, v in r.items() if k not in ("ground", "objects")} for r in res["episodes"]])))
+    assert main(["eval", "--table", str(out), "--by-scene"]) == 0
+    assert capsys.readouterr().out == table
+    # without the overrides the recipe builds other episodes (another hash): one line, exit 2
+    (out / "results.json").write_text(json.dumps(dict(json.loads((out / "results.json").read_text()),
+                                                      bench=dict(res["bench"], sets=[]))))
+    assert main(["eval", "--table", str(out), "--by-scene"]) == 2
+    assert "no scene traits" in capsys.readouterr().err
