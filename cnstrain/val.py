@@ -228,21 +228,31 @@ class SceneTraits:
     """The scene traits (:func:`cnstrain.evaluate.metrics.scene_traits`) of a recipe's samples,
     read from the scene specs their shards carry as attachments: a sample (data source index,
     dataset index, scene id) asks the shard that holds it, which is read once (its summary and
-    attachments; a shard in object storage is fetched into a temporary file)."""
+    attachments; a shard in object storage through the loader's shard cache,
+    :func:`cnsdata.dataset.manifest.shard_file`)."""
 
     def __init__(self, recipe):
+        from cnsdata.objectcache import ObjectCache
         from cnsdata.storage import parse_storage_options
 
+        from .data import LoaderConfig
+
+        loader = LoaderConfig.from_recipe(recipe)
         self.sources = [s.path for s in recipe.data.sources]
         self.options = parse_storage_options(recipe.data.storage_options)
+        self.cache = ObjectCache(loader.cache_dir, loader.cache_bytes)
         self._shards: dict[int, tuple] = {}  # source -> (root, first indices, entries)
         self._read: dict[tuple[int, str], dict[str, dict]] = {}  # (source, shard name) -> traits by scene id
 
     def __call__(self, source: int, index: int, scene_id: str) -> dict | None:
         import bisect
 
-        from cnsdata.dataset.manifest import read_manifest
+        from cnsdata.dataset.manifest import read_manifest, shard_file
+        from cnsdata.dataset.shards import read_shard_info
+        from cnsdata.sim.scene import SceneSpec
         from cnsdata.storage import open_root
+
+        from .evaluate.metrics import scene_traits
 
         if source not in self._shards:
             root = open_root(self.sources[source], self.options)
@@ -254,27 +264,9 @@ class SceneTraits:
             return None
         key = (source, entries[k].name)
         if key not in self._read:
-            self._read[key] = self._scenes(root, entries[k].name)
+            scenes = read_shard_info(shard_file(root, entries[k], self.cache)).scenes
+            self._read[key] = {sid: scene_traits(SceneSpec.from_dict(spec)) for sid, spec in scenes.items()}
         return self._read[key].get(scene_id)
-
-    @staticmethod
-    def _scenes(root, name: str) -> dict[str, dict]:
-        import tempfile
-
-        from cnsdata.dataset.manifest import shard_rel
-        from cnsdata.dataset.shards import read_shard_info
-        from cnsdata.sim.scene import SceneSpec
-
-        from .evaluate.metrics import scene_traits
-
-        if root.is_local:
-            scenes = read_shard_info(root.where(shard_rel(name))).scenes
-        else:
-            with tempfile.NamedTemporaryFile(suffix=".mcap") as f:
-                f.write(root.read_bytes(shard_rel(name)))
-                f.flush()
-                scenes = read_shard_info(f.name).scenes
-        return {scene_id: scene_traits(SceneSpec.from_dict(spec)) for scene_id, spec in scenes.items()}
 
 
 @torch.no_grad()
@@ -297,7 +289,7 @@ def binned_table(model, recipe) -> dict:
     it = Streams(recipe, 0, 1).val_iter()
     if it is None:
         raise UserError("the recipe's data sources have no val samples")
-    from .evaluate.metrics import GROUND_KINDS, OBJECT_BINS, object_bin_label
+    from .evaluate.metrics import OBJECT_BIN_LABELS, ground_order, object_bin
 
     model.eval()
     traits_of = SceneTraits(recipe)
@@ -340,12 +332,10 @@ def binned_table(model, recipe) -> dict:
             out.append(row((values >= lo) & ((values <= hi) if last else (values < hi)), lo=lo, hi=hi))
         return out
 
-    g, o = np.asarray(grounds), np.asarray(objects)
-    kinds = [k for k in GROUND_KINDS + ("unknown",) if (g == k).any()]
+    g, o = np.asarray(grounds), np.asarray([object_bin(n) for n in objects])
     return {"pairs": int(len(d)), "roll": rows(rolls, ROLL_BINS_DEG), "tilt": rows(tilts, TILT_BINS_DEG),
-            "ground": [row(g == k, name=k) for k in kinds],
-            "objects": [row((o >= lo) if hi is None else (o >= lo) & (o <= hi), name=object_bin_label(lo, hi))
-                        for lo, hi in OBJECT_BINS]}
+            "ground": [row(g == k, name=k) for k in ground_order(grounds)],
+            "objects": [row(o == b, name=b) for b in OBJECT_BIN_LABELS]}
 
 
 def configure_parser(p) -> None:

@@ -64,10 +64,25 @@ def object_bin_label(lo: int, hi: int | None) -> str:
     return f"{lo}+" if hi is None else (str(lo) if lo == hi else f"{lo}-{hi}")
 
 
+OBJECT_BIN_LABELS = tuple(object_bin_label(lo, hi) for lo, hi in OBJECT_BINS)
+"""The OBJECT_BINS as the tables name them: "1", "2-3", "4+"."""
+
+
+def object_bin(n: int) -> str | None:
+    """The label of the OBJECT_BINS bin holding ``n`` objects (None for none: no scene)."""
+    return next((object_bin_label(lo, hi) for lo, hi in OBJECT_BINS if n >= lo and (hi is None or n <= hi)), None)
+
+
+def ground_order(names) -> list[str]:
+    """The ground kinds among ``names``, in GROUND_KINDS order, then any this list does not know."""
+    names = set(names)
+    return [k for k in GROUND_KINDS if k in names] + sorted(names - set(GROUND_KINDS))
+
+
 def success_by_scene(records: list[dict]) -> dict | None:
     """Successes by the episodes' scene traits (the ``ground`` and ``objects`` fields of
     :func:`scene_traits`): {"ground": [{"name", "successes", "episodes"}] for each kind present,
-    in GROUND_KINDS order; "objects": the same for each OBJECT_BINS bin}. None when a record
+    in :func:`ground_order`; "objects": the same for each OBJECT_BINS bin}. None when a record
     lacks the traits (results written before they were recorded)."""
     if not records or any("ground" not in r or "objects" not in r for r in records):
         return None
@@ -75,11 +90,8 @@ def success_by_scene(records: list[dict]) -> dict | None:
     def row(name, inside):
         return {"name": name, "successes": sum(1 for r in inside if r["success"]), "episodes": len(inside)}
 
-    kinds = [k for k in GROUND_KINDS if any(r["ground"] == k for r in records)]
-    kinds += sorted({r["ground"] for r in records} - set(kinds))  # a kind this list does not know
-    ground = [row(k, [r for r in records if r["ground"] == k]) for k in kinds]
-    objects = [row(object_bin_label(lo, hi), [r for r in records if r["objects"] >= lo and (hi is None or r["objects"] <= hi)])
-               for lo, hi in OBJECT_BINS]
+    ground = [row(k, [r for r in records if r["ground"] == k]) for k in ground_order(r["ground"] for r in records)]
+    objects = [row(b, [r for r in records if object_bin(r["objects"]) == b]) for b in OBJECT_BIN_LABELS]
     return {"ground": ground, "objects": objects}
 
 

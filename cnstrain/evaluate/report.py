@@ -10,7 +10,7 @@ import numpy as np
 from cnsdata.errors import UserError
 
 from .loop import EpisodeResult
-from .metrics import GROUND_KINDS, OBJECT_BINS, object_bin_label, scene_traits, success_by_initial_re, success_by_scene, summarise
+from .metrics import OBJECT_BIN_LABELS, ground_order, scene_traits, success_by_initial_re, success_by_scene, summarise
 
 RESULTS_VERSION = 1
 
@@ -295,9 +295,8 @@ def scene_table(dirs: list[str]) -> str:
         res = read_results(d)
         pooled.setdefault(res["label"], []).extend(scene_records(res, d))
     tables = {lab: success_by_scene(recs) for lab, recs in pooled.items()}
-    kinds = [k for k in GROUND_KINDS if any(r["name"] == k and r["episodes"] for t in tables.values() for r in t["ground"])]
-    kinds += sorted({r["name"] for t in tables.values() for r in t["ground"]} - set(kinds) - set(GROUND_KINDS))
-    bins = [object_bin_label(lo, hi) for lo, hi in OBJECT_BINS]
+    kinds = ground_order(r["name"] for t in tables.values() for r in t["ground"])
+    bins = OBJECT_BIN_LABELS
     rows = ["| policy | episodes | " + " | ".join(f"ground `{k}`" for k in kinds) + " | "
             + " | ".join(f"{b} object{'' if b == '1' else 's'}" for b in bins) + " |\n",
             "|---|---|" + "---|" * (len(kinds) + len(bins)) + "\n"]

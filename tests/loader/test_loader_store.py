@@ -129,14 +129,16 @@ def test_a_damaged_object_is_a_corrupt_shard_naming_its_url(s3, tiny_dataset, tm
 def test_val_scene_traits_read_from_the_store_are_the_local_ones(remote, tiny_dataset):
     """cnstrain val --bins by scene on a source in the store: each sample's scene traits, read
     from the scene specs of the shard that holds it (fetched), are those of the local copy."""
-    from types import SimpleNamespace
+    from pathlib import Path
 
     from cnsdata.dataset.shards import read_shard
+    from cnstrain.recipe import load_train_recipe
     from cnstrain.val import SceneTraits
 
+    tiny = Path(__file__).resolve().parents[2] / "recipes/train/tiny-P.toml"
+
     def traits(location):
-        return SceneTraits(SimpleNamespace(data=SimpleNamespace(sources=[SimpleNamespace(path=str(location))],
-                                                                storage_options=())))
+        return SceneTraits(load_train_recipe(tiny, [f'data.sources=[{{path="{location}"}}]']))
 
     local, store = traits(tiny_dataset), traits(remote)
     samples = [s for p in sorted((tiny_dataset / "shards").glob("*.mcap")) for s in read_shard(p, decode_images=False)]
