@@ -1,4 +1,5 @@
-"""``cnstrain dagger --run RUN --out DIR``: DAgger shards from rolling out a training run's policy.
+"""``cnstrain dagger --run RUN --out DIR``: DAgger shards from rolling out a training run's policy
+(or an exported policy folder's: a DAgger round on a finished policy, as its card runs it).
 
 The policy half of DAgger (the torch-free half, settings, episode draws, expert labels, shards
 and manifest, is :mod:`cnsdata.dataset.dagger`). Each collector worker w runs episodes n = 0, 1, 2, ...
@@ -50,10 +51,20 @@ class PolicyRollouts:
 
     def refresh_policy(self, wait_s: float = 600.0) -> None:
         """Load the latest complete checkpoint if it is newer than the one in use (waits for
-        the first one)."""
+        the first one); an exported policy folder (:func:`is_policy_folder`) is loaded once, as
+        ``cnstrain eval`` loads it (its card's arrival threshold and confidence gate), its
+        card's training step standing for the checkpoint's."""
         from .checkpoint import latest_checkpoint, step_of
         from .policy import NeuralPolicy
 
+        if is_policy_folder(self.run_dir):
+            if self.policy is None:
+                import torch
+
+                torch.set_num_threads(1)
+                self.policy = NeuralPolicy.from_checkpoint(self.run_dir)
+                self.checkpoint_step = policy_step(self.run_dir)
+            return
         deadline = time.time() + wait_s
         while True:
             ckpt = latest_checkpoint(self.run_dir)
@@ -113,6 +124,26 @@ class PolicyRollouts:
         return count
 
 
+def is_policy_folder(path: Path) -> bool:
+    """Whether ``path`` is an exported policy (``cnstrain export``: model.safetensors beside
+    card.json) rather than a training run: a DAgger round on a finished policy."""
+    path = Path(path)
+    return (path / "model.safetensors").is_file() and (path / "card.json").is_file() and not (path / "checkpoints").is_dir()
+
+
+def policy_step(path: Path) -> int:
+    """The training step an exported policy's weights came from (its card's ``step``; 0 if
+    the card has none): what the beta schedule reads."""
+    import json
+
+    card = Path(path) / "card.json"
+    try:
+        step = json.loads(card.read_text()).get("step", 0)
+    except (OSError, ValueError) as e:
+        raise UserError(f"unreadable policy card: {e}", card) from e
+    return int(step) if isinstance(step, int) and not isinstance(step, bool) and step >= 0 else 0
+
+
 def collect(run_dir, out_dir, recipe: DataRecipe, settings: DaggerSettings, worker: int = 0, episodes: int = 0,
             stop_after_s: float = 0.0, quiet: bool = False) -> int:
     """Worker ``worker``'s loop (:func:`cnsdata.dataset.dagger.collect_shards` with this run's
@@ -135,7 +166,7 @@ def run(args) -> int:
     if args.workers < 1:
         raise UserError("--workers must be at least 1")
     if not Path(args.run).is_dir():
-        raise UserError("no such run directory", args.run)
+        raise UserError("no such run directory or policy folder", args.run)
     out = open_root(args.out, parse_storage_options(args.storage_option))
     jobs = [(args.run, out, recipe, settings, w, args.episodes, args.seconds) for w in range(args.workers)]
     if args.workers == 1:

@@ -167,7 +167,7 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
 
     from cnsdata.config import recipe_hash
 
-    from .checkpoint import model_file
+    from .checkpoint import PREFIX, model_file, step_of
     from .model import load_model
     from .model.serialization import save_model
     from .model_card import model_card
@@ -184,7 +184,12 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
     if half:
         model = model.to(torch.float16)
     rows = read_metrics(run) if src is None else []
-    val = [r for r in rows if "val_loss" in r]
+    # the step of the weights exported: their checkpoint's (a run stopped between checkpoints
+    # has logged steps past it), else the last logged one
+    ckpt = weights.parent.name
+    step = (step_of(weights.parent) if ckpt.startswith(PREFIX) and ckpt[len(PREFIX):].isdigit()
+            else max((r["step"] for r in rows), default=0))
+    val = [r for r in rows if "val_loss" in r and r["step"] <= step]
     card = {
         "name": recipe.get("name"),
         "weights": "model.safetensors",
@@ -192,7 +197,7 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
         "parameters": sum(p.numel() for p in model.parameters()),
         "source_run": str(run),
         "source_weights": str(weights),
-        "step": max((r["step"] for r in rows), default=0),
+        "step": step,
         "recipe_hash": recipe_hash(recipe),
         "validation": val[-1] if val else None,
         "data": _data_sources(recipe),

@@ -317,7 +317,8 @@ def collect_shards(out_dir, recipe: DataRecipe, settings: DaggerSettings, worker
 
 def configure_parser(p) -> None:
     """The collector's arguments (``cnstrain dagger``; ``cnsdata dagger`` only points there)."""
-    p.add_argument("--run", required=True, help="cnstrain fit run directory whose checkpoints act")
+    p.add_argument("--run", required=True, help="cnstrain fit run directory whose checkpoints act, "
+                                                "or an exported policy folder (cnstrain export)")
     p.add_argument("--out", required=True, help="DAgger dataset directory, or object-store URL (s3://bucket/prefix), created or extended")
     p.add_argument("--recipe", default="recipes/data/tiny.toml", help="data recipe for scenes/poses/camera, with an optional [dagger] table")
     p.add_argument("--workers", type=int, default=1, help="collector processes")

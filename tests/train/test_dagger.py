@@ -120,3 +120,38 @@ def test_an_episode_ends_before_a_blank_current_image(trained, tmp_path, monkeyp
     assert [s.episode["step"] for s in samples] == [0, 1, 2]
     result = validate(out, workers=1)
     assert result["ok"], result["problems"]
+
+
+def test_a_policy_folder_rolls_out_as_the_run_it_was_exported_from(trained, tmp_path):
+    """``--run`` may name an exported policy (a DAgger round on a finished policy): exported in
+    fp32 from the run's last checkpoint, it draws the same episodes and writes the same samples
+    as the run itself, with the card's training step as the checkpoint step."""
+    import json
+
+    import numpy as np
+
+    from cnsdata.dataset.dagger import load_dagger_recipe
+    from cnstrain.checkpoint import latest_checkpoint, step_of
+    from cnstrain.dagger import collect, is_policy_folder
+
+    policy = tmp_path / "policy"
+    subprocess.run([sys.executable, "-m", "cnstrain", "export", str(trained["run"]), "--out", str(policy), "--fp32"],
+                   check=True, capture_output=True)
+    assert is_policy_folder(policy) and not is_policy_folder(trained["run"])
+    step = step_of(latest_checkpoint(trained["run"]))
+    assert json.loads((policy / "card.json").read_text())["step"] == step
+    recipe, settings = load_dagger_recipe(trained["recipe"])
+
+    def samples(source, out):
+        n = collect(source, out, recipe, settings, episodes=1, quiet=True)
+        got = [s for e in read_manifest(out).shards for s in read_shard(out / "shards" / e.name)]
+        assert n == len(got) > 0
+        return got
+
+    from_run, from_policy = samples(trained["run"], tmp_path / "a"), samples(policy, tmp_path / "b")
+    assert len(from_run) == len(from_policy)
+    for a, b in zip(from_run, from_policy):
+        assert b.episode["checkpoint_step"] == step == a.episode["checkpoint_step"]
+        np.testing.assert_array_equal(a.current_image, b.current_image)
+        np.testing.assert_array_equal(a.label, b.label)
+        np.testing.assert_array_equal(a.T_world_cur, b.T_world_cur)
