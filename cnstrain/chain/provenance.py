@@ -35,6 +35,9 @@ WALL_CLOCK_FIELDS = ("act_seconds",)
 """Episode fields of results.json that are timings, not outcomes."""
 SCENE_FIELDS = ("ground", "objects")
 """Episode fields of results.json that describe the benchmark's scene, not the run's outcome."""
+DIAGNOSTIC_FIELDS = ("speed_ratio",)
+"""Episode fields of results.json added after digests were first recorded that summarise the
+trajectory rather than its outcome: left out so that digests of older runs still compare."""
 
 
 def _sha(obj) -> str:
@@ -73,7 +76,7 @@ def results_digest(folder: str | Path) -> str:
         episodes = json.loads(p.read_text())["episodes"]
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise UserError(f"not a readable cnstrain eval results.json ({e})", p) from None
-    return _sha([{k: v for k, v in ep.items() if k not in WALL_CLOCK_FIELDS + SCENE_FIELDS} for ep in episodes])
+    return _sha([{k: v for k, v in ep.items() if k not in WALL_CLOCK_FIELDS + SCENE_FIELDS + DIAGNOSTIC_FIELDS} for ep in episodes])
 
 
 DIGESTS = {"generate": dataset_digest, "dagger": dataset_digest, "fit": weights_digest, "export": weights_digest,

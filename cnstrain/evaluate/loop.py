@@ -106,13 +106,34 @@ class EpisodeResult:
                 "out_of_view_steps": self.out_of_view_steps, **self._diagnostics()}
 
     def _diagnostics(self) -> dict:
-        """First-step cosine to the expert and the policy's least unit-world speed (None when
-        there is no step)."""
+        """First-step cosine to the expert, the policy's least unit-world speed and its
+        :func:`speed_ratio` (None when there is no step, or no step to read)."""
         if self.expert is None or not len(self.expert):
-            return {"first_cosine": None, "min_speed": None}
+            return {"first_cosine": None, "min_speed": None, "speed_ratio": None}
         d = step_diagnostics(self)
         c = d["cosine"][0]
-        return {"first_cosine": None if not np.isfinite(c) else float(c), "min_speed": float(np.min(d["speed"]))}
+        return {"first_cosine": None if not np.isfinite(c) else float(c), "min_speed": float(np.min(d["speed"])),
+                "speed_ratio": speed_ratio(d)}
+
+
+SPEED_RATIO_COSINE = 0.9
+"""The steps :func:`speed_ratio` reads: those whose command points within about 25 deg of the
+expert's (cosine at least this)."""
+
+
+def speed_ratio(diagnostics: dict) -> float | None:
+    """How fast the policy closes where it heads the right way: the median, over the steps
+    whose cosine to the expert is at least :data:`SPEED_RATIO_COSINE`, of its unit-world speed
+    over the expert's (1: PBVS of the true pose; 0.25: four times slower), from
+    :func:`step_diagnostics`; None where no step qualifies. A policy trained on sampled pairs
+    can command the right direction at a fraction of the expert's speed along its own
+    trajectories, where the remaining error hides in the image (docs/notebook.md, 2026-12-24)."""
+    cos, nv, ne = diagnostics["cosine"], diagnostics["speed"], diagnostics["expert_speed"]
+    with np.errstate(invalid="ignore"):
+        keep = (cos >= SPEED_RATIO_COSINE) & (ne > 0)
+    if not keep.any():
+        return None
+    return float(np.median(nv[keep] / ne[keep]))
 
 
 def unit_world(v: np.ndarray, d_star: float) -> np.ndarray:

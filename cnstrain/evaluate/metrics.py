@@ -95,6 +95,16 @@ def success_by_scene(records: list[dict]) -> dict | None:
     return {"ground": ground, "objects": objects}
 
 
+def speed_ratio_summary(records: list[dict]) -> dict | None:
+    """The episodes' ``speed_ratio`` (:func:`cnstrain.evaluate.loop.speed_ratio`): their median
+    and how many episodes had one; None where none had (results written before it was
+    recorded, or no step heading the expert's way)."""
+    values = [r["speed_ratio"] for r in records if r.get("speed_ratio") is not None]
+    if not values:
+        return None
+    return {"median": float(np.median(values)), "episodes": len(values)}
+
+
 def summarise(records: list[dict]) -> dict:
     """The summary of per-episode records (see :meth:`EpisodeResult.record`)."""
     n = len(records)
@@ -114,6 +124,7 @@ def summarise(records: list[dict]) -> dict:
         "re_deg": {"success": mean_std(r["re_deg"] for r in ok), "all": mean_std(r["re_deg"] for r in records)},
         "steps": {"success": mean_std(r["steps"] for r in ok), "all": mean_std(r["steps"] for r in records)},
         "path_ratio": mean_std(r["path_ratio"] for r in records if "path_ratio" in r),
+        "speed_ratio": speed_ratio_summary(records),
         "converged_seconds": mean_std(r["steps"] * r.get("dt", 0.02) for r in ok),
         "fps": calls / act_s if act_s > 0 else None,
         "policy_calls": calls,

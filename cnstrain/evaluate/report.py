@@ -9,7 +9,7 @@ import numpy as np
 
 from cnsdata.errors import UserError
 
-from .loop import EpisodeResult
+from .loop import SPEED_RATIO_COSINE, EpisodeResult
 from .metrics import OBJECT_BIN_LABELS, ground_order, scene_traits, success_by_initial_re, success_by_scene, summarise
 
 RESULTS_VERSION = 1
@@ -66,6 +66,7 @@ def results_markdown(res: dict) -> str:
              + ", ".join(f"{b['lo']:.0f}-{b['hi']:.0f} deg {b['successes']}/{b['episodes']}"
                          for b in success_by_initial_re(res["episodes"])) + ".\n\n",
              scene_line(success_by_scene(res["episodes"])),
+             speed_line(s.get("speed_ratio")),
              "| episode | success | stop | steps | TE (mm) | RE (deg) | initial TE (mm) | initial RE (deg) | d* (m) |\n",
              "|---|---|---|---|---|---|---|---|---|\n"]
     for r in res["episodes"]:
@@ -74,6 +75,16 @@ def results_markdown(res: dict) -> str:
                      f"| {r['d_star']:.3f} |\n")
     lines.append("\n![camera paths](trajectories-3d.png)\n\n![errors](errors.png)\n")
     return "".join(lines)
+
+
+def speed_line(ratio: dict | None) -> str:
+    """results.md's line of the policy's speed against the expert's where their directions
+    agree ('' without it)."""
+    if ratio is None:
+        return ""
+    return (f"Speed against the expert's (PBVS of the true pose) on the steps heading its way (cosine >= "
+            f"{SPEED_RATIO_COSINE}): median {ratio['median']:.2f} over {ratio['episodes']} episodes "
+            f"(1: as fast; below 1 the policy closes more slowly).\n\n")
 
 
 def scene_line(scenes: dict | None) -> str:

@@ -40,6 +40,9 @@ def test_eval_writes_results_and_is_independent_of_workers(manifest, tmp_path, c
     for name in ("results.md", "trajectories-3d.png", "errors.png", "trajectories.npz"):
         assert (out / name).stat().st_size > 0
     assert "| pbvs-oracle | 2/2" in (out / "results.md").read_text()
+    # the oracle is the expert: as fast as it on every step, and results.md says so
+    assert res["summary"]["speed_ratio"] == {"median": pytest.approx(1.0), "episodes": 2}
+    assert "cosine >= 0.9): median 1.00 over 2 episodes" in (out / "results.md").read_text()
     two = evaluate_policy("pbvs-oracle", manifest, None, workers=2)
     assert _records(two) == _records(res)
     short = evaluate_policy("pbvs-oracle", manifest, None, workers=1, episodes=1, max_steps=5)

@@ -10,7 +10,8 @@ from cnsdata.control.policy import PBVSOracle
 from cnsdata.geometry import pose_errors
 from cnsdata.sim.render import Renderer
 from cnstrain.evaluate.bench import BenchCamera, BenchRecipe, LoopConfig, build_benchmark
-from cnstrain.evaluate.loop import is_success, run_episode
+from cnstrain.evaluate.loop import SPEED_RATIO_COSINE, is_success, run_episode, speed_ratio
+from cnstrain.evaluate.metrics import summarise
 
 
 def _oracle():
@@ -41,10 +42,55 @@ def test_oracle_reaches_every_desired_pose(bench, renderer):
         assert np.linalg.norm(res.positions[-1] - ep.T_world_des[:3, 3]) * 1e3 == pytest.approx(res.te_mm, abs=1e-9)
         # PBVS moves the camera centre on a straight line to the goal.
         assert res.path_ratio == pytest.approx(1.0, abs=1e-3)
+        # It commands the expert's own velocity: as fast as the expert on every step.
+        assert res.record()["speed_ratio"] == pytest.approx(1.0, abs=1e-12)
         # Under PBVS theta shrinks by (1 - gain dt) per step (rotation about a fixed axis).
         k = np.arange(30)
         expected = res.initial_re_deg * (1 - loop.gain * loop.dt) ** k
         np.testing.assert_allclose(res.errors[:30, 1], expected, rtol=1e-6)
+
+
+class _Slow:
+    """PBVS of the true pose at a fraction of its speed: the right direction, closing slowly."""
+
+    uses_images = False
+
+    def __init__(self, scale):
+        self.inner, self.scale, self.name = _oracle(), scale, "slow"
+
+    def reset(self, obs):
+        self.inner.reset(obs)
+
+    def act(self, obs):
+        return self.scale * np.asarray(self.inner.act(obs), dtype=float)
+
+
+def test_speed_ratio_reads_how_much_slower_a_right_headed_policy_closes(bench, renderer):
+    loop = LoopConfig(max_steps=60)
+    res = run_episode(_Slow(0.3), bench.episodes[0], renderer, loop)
+    assert res.steps == 60 and not res.success  # too slow for 60 steps
+    assert res.record()["speed_ratio"] == pytest.approx(0.3, abs=1e-9)
+
+
+def test_speed_ratio_skips_the_steps_that_head_elsewhere():
+    e = np.array([[1.0, 0, 0, 0, 0, 0]] * 5)
+    # cosines 1, 1, 1, 0 (orthogonal), 0.8 (below the threshold); speeds 0.2, 0.5, 0.4, 3, 7
+    v = np.array([[0.2, 0, 0, 0, 0, 0], [0.5, 0, 0, 0, 0, 0], [0.4, 0, 0, 0, 0, 0],
+                  [0, 3.0, 0, 0, 0, 0], [5.6, 4.2, 0, 0, 0, 0]])
+    nv, ne = np.linalg.norm(v, axis=1), np.linalg.norm(e, axis=1)
+    d = {"cosine": (v * e).sum(1) / (nv * ne), "speed": nv, "expert_speed": ne}
+    assert d["cosine"][4] == pytest.approx(0.8) and 0.8 < SPEED_RATIO_COSINE
+    assert speed_ratio(d) == pytest.approx(0.4)
+    d["cosine"] = np.array([np.nan, 0.5, -1.0, 0.0, 0.89])
+    assert speed_ratio(d) is None
+
+
+def test_summary_speed_ratio_is_the_median_of_the_episodes_that_have_one():
+    base = {"success": True, "stop_reason": "converged", "steps": 10, "te_mm": 1.0, "re_deg": 0.1,
+            "act_seconds": 0.1, "failed_steps": 0, "initial_re_deg": 10.0}
+    recs = [dict(base, speed_ratio=r) for r in (0.2, 0.4, None, 1.0)]
+    assert summarise(recs)["speed_ratio"] == {"median": pytest.approx(0.4), "episodes": 3}
+    assert summarise([base, dict(base, speed_ratio=None)])["speed_ratio"] is None
 
 
 class _Constant:
