@@ -39,12 +39,17 @@ def step_of(path: Path) -> int:
     return int(path.name[len(PREFIX):])
 
 
+def is_checkpoint_name(name: str) -> bool:
+    """Whether a folder name is a checkpoint's (``step-`` and the step's digits)."""
+    return name.startswith(PREFIX) and name[len(PREFIX):].isdigit()
+
+
 def complete_checkpoints(run_dir: str | Path) -> list[Path]:
     """Complete checkpoints, oldest first."""
     d = checkpoint_dir(run_dir)
     if not d.is_dir():
         return []
-    found = [p for p in d.iterdir() if p.is_dir() and p.name.startswith(PREFIX) and p.name[len(PREFIX):].isdigit() and (p / MARKER).is_file()]
+    found = [p for p in d.iterdir() if p.is_dir() and is_checkpoint_name(p.name) and (p / MARKER).is_file()]
     return sorted(found, key=step_of)
 
 
@@ -153,7 +158,7 @@ def prune(run_dir: str | Path, keep_last: int, best_step: int | None) -> None:
 def store_checkpoints(store) -> list[str]:
     """Names (``step-N``) of the complete checkpoints in a store root, oldest first."""
     names = {k.split("/", 1)[0] for k in store.find("checkpoints") if k.endswith(f"/{MARKER}")}
-    return sorted((n for n in names if n.startswith(PREFIX) and n[len(PREFIX):].isdigit()), key=lambda n: int(n[len(PREFIX):]))
+    return sorted((n for n in names if is_checkpoint_name(n)), key=lambda n: int(n[len(PREFIX):]))
 
 
 def push_checkpoint(store, ckpt: Path) -> None:

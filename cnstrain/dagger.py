@@ -41,6 +41,7 @@ class PolicyRollouts:
 
     def __init__(self, run_dir: Path, recipe: DataRecipe, settings: DaggerSettings, worker: int):
         self.run_dir, self.settings = Path(run_dir), settings
+        self.folder = is_policy_folder(self.run_dir)  # an exported policy: loaded once
         self.world = DaggerWorld(recipe, settings, worker)
         self.renderer_name = self.world.renderer.name
         self.policy = None
@@ -57,7 +58,7 @@ class PolicyRollouts:
         from .checkpoint import latest_checkpoint, step_of
         from .policy import NeuralPolicy
 
-        if is_policy_folder(self.run_dir):
+        if self.folder:
             if self.policy is None:
                 import torch
 

@@ -167,7 +167,7 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
 
     from cnsdata.config import recipe_hash
 
-    from .checkpoint import PREFIX, model_file, step_of
+    from .checkpoint import is_checkpoint_name, model_file, step_of
     from .model import load_model
     from .model.serialization import save_model
     from .model_card import model_card
@@ -186,8 +186,7 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
     rows = read_metrics(run) if src is None else []
     # the step of the weights exported: their checkpoint's (a run stopped between checkpoints
     # has logged steps past it), else the last logged one
-    ckpt = weights.parent.name
-    step = (step_of(weights.parent) if ckpt.startswith(PREFIX) and ckpt[len(PREFIX):].isdigit()
+    step = (step_of(weights.parent) if is_checkpoint_name(weights.parent.name)
             else max((r["step"] for r in rows), default=0))
     val = [r for r in rows if "val_loss" in r and r["step"] <= step]
     card = {

@@ -129,8 +129,7 @@ def speed_ratio(diagnostics: dict) -> float | None:
     can command the right direction at a fraction of the expert's speed along its own
     trajectories, where the remaining error hides in the image (docs/notebook.md, 2026-12-24)."""
     cos, nv, ne = diagnostics["cosine"], diagnostics["speed"], diagnostics["expert_speed"]
-    with np.errstate(invalid="ignore"):
-        keep = (cos >= SPEED_RATIO_COSINE) & (ne > 0)
+    keep = (cos >= SPEED_RATIO_COSINE) & (ne > 0)  # NaN cosines compare False
     if not keep.any():
         return None
     return float(np.median(nv[keep] / ne[keep]))
