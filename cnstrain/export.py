@@ -10,9 +10,9 @@ The folder holds what a user needs to run the policy and to know where it came f
   source's name, size and recipe hash (the datasets' own ``dataset.json``), the ``init_from``
   chain of a staged run, and the summaries of the closed-loop results given with
   ``--results`` (``cnstrain eval`` output folders), and how the policy is meant to run: its
-  arrival threshold (``--arrive``), Kalman smoothing (``--kalman``) and when it holds still for
-  want of confident matches (``--unsure-confidence``), which ``cnstrain eval`` applies unless
-  told otherwise.
+  arrival threshold (``--arrive``), Kalman smoothing (``--kalman``), when it holds still for
+  want of confident matches (``--unsure-confidence``) and how it scales its command near the
+  goal (``--adaptive-gain``), which ``cnstrain eval`` applies unless told otherwise.
 
 Every file is written atomically (a temporary file renamed into place).
 """
@@ -145,8 +145,13 @@ def chain_entry(chain: str | Path) -> dict:
     return {"recipe": str(chain), "steps": steps}
 
 
+CLOSED_LOOP_SETTINGS = ("arrive", "unsure", "kalman", "adaptive_gain")
+"""The card's keys that change what a policy does in a closed loop (beside its model settings):
+an export that changes one of them does not carry its source's closed-loop results over."""
+
+
 def export_policy(run: str | Path, out: str | Path, results: list[str] = (), half: bool = True, arrive: float = 0.0,
-                  unsure: tuple[float, int, int] | None = None,
+                  unsure: tuple[float, int, int] | None = None, adaptive_gain: tuple[float, ...] | None = None,
                   kalman: tuple[float, float] | None = None, model_settings: list[str] = (), baselines: list[str] = (),
                   about: str = "", limits: list[str] = (), chain: str | Path | None = None) -> Path:
     """Write the run's latest weights (fp16 unless ``half`` is False), its recipe, a card and
@@ -156,13 +161,15 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
     what ``cnstrain eval`` applies unless told otherwise): ``arrive`` (> 0), its arrival
     threshold (``cnstrain val --arrival`` suggests one; also read by
     :meth:`cnstrain.policy.NeuralPolicy.from_checkpoint`), ``unsure`` (confidence, steps, after), when
-    it holds still for want of confident matches, and ``kalman`` (q, r), the loop's Kalman
-    smoothing of its command. ``model_settings`` (``KEY=VALUE``) change model config keys
+    it holds still for want of confident matches, ``adaptive_gain`` (gain at zero, knee[, least
+    confidence]), how it scales its command by its predicted speed (none at gain 1), and ``kalman`` (q, r), the loop's
+    Kalman smoothing of its command. ``model_settings`` (``KEY=VALUE``) change model config keys
     that leave the weights as they are (:func:`with_model_settings`); the card lists them.
     ``results`` and ``baselines`` are ``cnstrain eval`` folders of this policy and of what it
     is compared with; ``about``, ``limits`` and ``chain`` (the chain recipe that makes it) are
     the model card's text. Exporting an exported policy folder again carries its provenance
-    over, and its closed-loop rows and text unless new ones (or new model settings) are given."""
+    over, and its text, and its closed-loop rows unless new ones are given or it runs otherwise
+    (new model settings, or another of :data:`CLOSED_LOOP_SETTINGS`)."""
     import torch
 
     from cnsdata.config import recipe_hash
@@ -212,10 +219,9 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
         if derived:
             card["derived_from"] = derived
         card.update({k: src[k] for k in ("data", "stages") if k in src})
-        if not new_settings:  # it runs as before: what was measured of it still holds
+        if not new_settings:  # the network computes as before: what was measured on val pairs still holds
             card["validation"] = src.get("validation")
-            for key in ("closed_loop", "baselines"):
-                card[key] = card[key] or src.get(key, [])
+            card["baselines"] = card["baselines"] or src.get("baselines", [])
         about, limits = about or src.get("about", ""), list(limits) or src.get("limits", [])
         chain_card = src.get("chain")
         merged = {m.partition("=")[0].strip(): m for m in list(src.get("model_settings", [])) + new_settings}
@@ -228,6 +234,11 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
         card["unsure"] = {"confidence": float(unsure[0]), "steps": int(unsure[1]), "after": int(unsure[2])}
     if kalman is not None:
         card["kalman"] = {"q": float(kalman[0]), "r": float(kalman[1])}
+    if adaptive_gain is not None and float(adaptive_gain[0]) != 1.0:
+        card["adaptive_gain"] = {"at_zero": float(adaptive_gain[0]), "knee": float(adaptive_gain[1]),
+                                 "confidence": float(adaptive_gain[2]) if len(adaptive_gain) > 2 else 0.0}
+    if src is not None and not new_settings and all(card.get(k) == src.get(k) for k in CLOSED_LOOP_SETTINGS):
+        card["closed_loop"] = card["closed_loop"] or src.get("closed_loop", [])  # it runs as before
     if model_settings:
         card["model_settings"] = list(model_settings)
     if about:
@@ -259,6 +270,11 @@ def configure_parser(p) -> None:
     p.add_argument("--unsure-steps", type=int, default=10, metavar="N", help="with --unsure-confidence (default 10)")
     p.add_argument("--unsure-after", type=int, default=0, metavar="N",
                    help="with --unsure-confidence: the steps are counted from step N of an episode on (default 0)")
+    p.add_argument("--adaptive-gain", type=float, nargs="+", default=None, metavar="X",
+                   help="AT_ZERO KNEE [CONFIDENCE]: the policy multiplies its command by 1 + (AT_ZERO - 1) "
+                        "exp(-speed / KNEE) of its predicted normalised speed (AT_ZERO near the goal, 1 far from it) "
+                        "on the steps whose mean match confidence is at least CONFIDENCE (default 0); stored in "
+                        "card.json; default none")
     p.add_argument("--kalman", action="store_true",
                    help="the policy runs with the loop's Kalman smoothing of its command (stored in card.json; "
                         "cnstrain eval applies it unless given --no-kalman)")
@@ -284,10 +300,14 @@ def run(args) -> int:
     if not 0.0 <= args.unsure_confidence < 1.0 or args.unsure_steps < 1 or args.unsure_after < 0:
         raise UserError(f"--unsure-confidence must be in [0, 1), --unsure-steps at least 1 and --unsure-after at least 0, "
                         f"got {args.unsure_confidence}, {args.unsure_steps} and {args.unsure_after}")
+    from .policy import adaptive_gain_error
+
+    if args.adaptive_gain is not None and (why := adaptive_gain_error(args.adaptive_gain)):
+        raise UserError(f"--adaptive-gain: {why}")
     kalman = (args.kalman_q, args.kalman_r) if args.kalman else None
     unsure = (args.unsure_confidence, args.unsure_steps, args.unsure_after) if args.unsure_confidence else None
     out = export_policy(args.run, args.out, args.results, half=not args.fp32, arrive=args.arrive, unsure=unsure,
-                        kalman=kalman, model_settings=args.model, baselines=args.baselines, about=args.about,
+                        adaptive_gain=args.adaptive_gain, kalman=kalman, model_settings=args.model, baselines=args.baselines, about=args.about,
                         limits=args.limit, chain=args.chain)
     print(f"cnstrain export: wrote {out}/model.safetensors, recipe.json, card.json and README.md")
     return 0

@@ -74,6 +74,11 @@ def _runs_with(card: dict) -> str:
         u = card["unsure"]
         after = f" (from step {u['after']} on)" if u.get("after") else ""
         parts.append(f"holds still once its mean match confidence stays below {u['confidence']:g} for {u['steps']} steps{after}")
+    if card.get("adaptive_gain"):
+        g = card["adaptive_gain"]
+        conf = f", on the steps whose mean match confidence is at least {g['confidence']:g}" if g.get("confidence") else ""
+        parts.append(f"an adaptive gain on its command, x{g['at_zero']:g} near the goal falling to x1 well above "
+                     f"predicted speed {g['knee']:g} (1 + ({g['at_zero']:g} - 1) exp(-speed / {g['knee']:g})){conf}")
     return "; ".join(parts) or "the network alone (no smoothing, no arrival threshold)"
 
 

@@ -15,6 +15,7 @@ The returned velocity is for gain 1 (the loop applies its own gain).
 from __future__ import annotations
 
 import contextlib
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -68,6 +69,9 @@ class CardSettings:
     unsure: tuple[float, int, int] | None = None
     """(confidence, steps, after) of :class:`NeuralPolicy`'s ``unsure_confidence``,
     ``unsure_steps`` and ``unsure_after`` (None: none; ``export --unsure-confidence``)."""
+    adaptive_gain: tuple[float, float, float] | None = None
+    """(gain at zero, knee, least confidence) of :class:`NeuralPolicy`'s ``adaptive_gain``
+    (None: none; ``export --adaptive-gain``)."""
 
     def unsure_options(self) -> dict:
         """The card's ``unsure`` as :class:`NeuralPolicy` keyword arguments (the gate off without one)."""
@@ -91,13 +95,40 @@ def card_settings(weights: Path) -> CardSettings:
         unsure = None if u is None else (float(u["confidence"]), u["steps"], u.get("after", 0))
         if unsure is not None and any(isinstance(n, bool) or not isinstance(n, int) for n in unsure[1:]):
             raise TypeError
+        g = d.get("adaptive_gain")
+        gain = None if g is None else (float(g["at_zero"]), float(g["knee"]), float(g.get("confidence", 0.0)))
     except (ValueError, TypeError, AttributeError, KeyError):
-        raise UserError("card.json: not a policy card (bad JSON, arrive, kalman or unsure value)", card) from None
+        raise UserError("card.json: not a policy card (bad JSON, arrive, kalman, unsure or adaptive_gain value)",
+                        card) from None
     if (not 0.0 <= arrive < 10.0 or (kalman is not None and not (kalman[0] > 0 and kalman[1] > 0))
-            or (unsure is not None and not (0.0 < unsure[0] < 1.0 and unsure[1] >= 1 and unsure[2] >= 0))):
+            or (unsure is not None and not (0.0 < unsure[0] < 1.0 and unsure[1] >= 1 and unsure[2] >= 0))
+            or (gain is not None and adaptive_gain_error(gain))):
         raise UserError("card.json: arrive must be in [0, 10), kalman's q and r positive, unsure's confidence in "
-                        "(0, 1), its steps at least 1 and its after at least 0", card)
-    return CardSettings(arrive, kalman, unsure)
+                        "(0, 1), its steps at least 1 and its after at least 0, adaptive_gain's at_zero in "
+                        "[1, 100], its knee positive and its confidence in [0, 1)", card)
+    return CardSettings(arrive, kalman, unsure, gain)
+
+
+def adaptive_gain_error(gain) -> str | None:
+    """Why ``gain`` (gain at zero, knee[, least confidence]) is not an adaptive gain (None if it is one)."""
+    try:
+        values = [float(x) for x in gain]
+        if len(values) not in (2, 3):
+            raise ValueError
+    except (TypeError, ValueError):
+        return f"adaptive gain must be two or three numbers (gain at zero, knee, least confidence), got {gain!r}"
+    at_zero, knee, confidence = (values + [0.0])[:3]
+    if not (1.0 <= at_zero <= 100.0 and 0.0 < knee < float("inf") and 0.0 <= confidence < 1.0):
+        return (f"adaptive gain's gain at zero must be in [1, 100], its knee positive and its least confidence in "
+                f"[0, 1), got {at_zero:g}, {knee:g} and {confidence:g}")
+    return None
+
+
+def adaptive_gain_factor(speed: float, at_zero: float, knee: float) -> float:
+    """The factor :class:`NeuralPolicy`'s ``adaptive_gain`` multiplies its command by at the
+    predicted normalised speed ``speed``: ``1 + (at_zero - 1) exp(-speed / knee)``, ``at_zero``
+    at rest, falling to 1 (the command as predicted) well above ``knee``."""
+    return 1.0 + (at_zero - 1.0) * math.exp(-speed / knee)
 
 
 class NeuralPolicy:
@@ -124,12 +155,21 @@ class NeuralPolicy:
     policy holds still for the rest of the episode and reports no estimate (``last_failed``), so
     the loop ends the episode as lost where the camera is, instead of following matches it
     cannot trust (0: off; chosen on tuning episodes, docs/notebook.md).
+    ``adaptive_gain``: (gain at zero, knee[, least confidence]), or None for none. On a step whose
+    mean match confidence is at least the least confidence (default 0), the command is
+    multiplied by :func:`adaptive_gain_factor` of the network's predicted normalised speed: by
+    the gain at zero near the goal, by nearly 1 (as predicted) far from it. Along its own trajectories a
+    policy can predict a small fraction of the speed the goal asks for once the error left is
+    one the image shows little of (docs/results.md, "How fast it closes"), so a closed loop
+    crawls; an adaptive gain, as classical visual servoing uses one (large at small errors,
+    smaller at large ones), speeds up that last part and leaves the wide moves as they were
+    (chosen on tuning episodes, docs/notebook.md).
     """
 
     def __init__(self, model: CNSNet, hybrid: bool = True, focal_aware: bool = True,
                  device: str | torch.device = "cpu", amp: bool = False, name: str = "cnsv2", arrive: float = 0.0,
                  search_every: int = 10, unsure_confidence: float = 0.0, unsure_steps: int = 10,
-                 unsure_after: int = 0):
+                 unsure_after: int = 0, adaptive_gain: tuple[float, ...] | None = None):
         self.model = model.to(device).eval()
         self.device = torch.device(device)
         self.hybrid, self.focal_aware, self.amp, self.name = hybrid, focal_aware, amp, name
@@ -144,6 +184,10 @@ class NeuralPolicy:
                              f"got {unsure_confidence}, {unsure_steps} and {unsure_after}")
         self.unsure_confidence, self.unsure_steps = float(unsure_confidence), int(unsure_steps)
         self.unsure_after = int(unsure_after)
+        if adaptive_gain is not None and (why := adaptive_gain_error(adaptive_gain)):
+            raise ValueError(why)
+        gain = None if adaptive_gain is None else tuple([float(x) for x in adaptive_gain] + [0.0])[:3]
+        self.adaptive_gain = None if gain is None or gain[0] == 1.0 else gain  # at zero 1: none
         self._doubtful = 0  # steps in a row with the mean confidence below unsure_confidence
         self.last_failed = False  # the last step held still: the policy does not trust its estimate
         self.last_confidence: float | None = None  # the last step's mean coarse-match confidence (None: no forward)
@@ -165,7 +209,8 @@ class NeuralPolicy:
         file, or a directory holding ``model.safetensors`` (a training checkpoint). UserError if
         it is missing or does not fit. ``kwargs`` go to the constructor; without ``arrive`` (or
         with None) the exported policy's own threshold is used (``card.json`` beside the weights,
-        written by ``cnstrain export --arrive``; 0 without one)."""
+        written by ``cnstrain export --arrive``; 0 without one), and so are its confidence gate
+        and adaptive gain where ``kwargs`` leave them out or None."""
         path = Path(path)
         if path.is_dir():
             path = path / "model.safetensors"
@@ -175,6 +220,8 @@ class NeuralPolicy:
         for key, value in card.unsure_options().items():  # the card's, where not given
             if kwargs.get(key) is None:
                 kwargs[key] = value
+        if kwargs.get("adaptive_gain") is None:
+            kwargs["adaptive_gain"] = card.adaptive_gain
         return cls(load_model(path, kwargs.get("device", "cpu")), **kwargs)
 
     def _tensor(self, rgb: np.ndarray) -> torch.Tensor:
@@ -251,6 +298,8 @@ class NeuralPolicy:
             v = hybrid_velocity(T_des_cur, xn_c, xn_d, Z_des=obs.d_star)
         else:
             v = v_real
+        if self.adaptive_gain is not None and self.last_confidence >= self.adaptive_gain[2]:
+            v = v * adaptive_gain_factor(float(np.linalg.norm(v_norm)), *self.adaptive_gain[:2])
         if self.arrive and float(np.linalg.norm(v_norm)) < self.arrive:
             v = np.zeros(6)
         self.last = StepInfo(v_norm, v_real, xg_c, xg_d, hybrid, v)

@@ -98,6 +98,9 @@ class ExportStep:
     """``--unsure-confidence``: the card's gate on the match confidence (0: none)."""
     unsure_steps: int = 10
     unsure_after: int = 0
+    adaptive_gain: tuple[float, ...] = ()
+    """``--adaptive-gain AT_ZERO KNEE [CONFIDENCE]``: the card's scaling of the command near the
+    goal (empty: none)."""
     model: tuple[str, ...] = ()
     """``--model KEY=VALUE`` settings of how the network runs."""
     about: str = ""

@@ -168,6 +168,8 @@ def _export(s: ExportStep, at: _Where) -> dict:
     if s.unsure_confidence:
         argv += ["--unsure-confidence", repr(s.unsure_confidence), "--unsure-steps", str(s.unsure_steps),
                  "--unsure-after", str(s.unsure_after)]
+    if s.adaptive_gain:
+        argv += ["--adaptive-gain", *(repr(float(x)) for x in s.adaptive_gain)]
     argv += [a for m in s.model for a in ("--model", m)]
     argv += ["--about", s.about] if s.about else []
     argv += [a for lim in s.limits for a in ("--limit", lim)]

@@ -58,6 +58,11 @@ def configure_parser(p) -> None:
                    help="steps in a row for --unsure-confidence (default: the card's, else 10)")
     p.add_argument("--unsure-after", type=int, default=None, metavar="N",
                    help="--unsure-confidence counts steps from step N of an episode on (default: the card's, else 0)")
+    p.add_argument("--adaptive-gain", type=float, nargs="+", default=None, metavar="X",
+                   help="neural policy, AT_ZERO KNEE [CONFIDENCE]: multiply the command by 1 + (AT_ZERO - 1) "
+                        "exp(-speed / KNEE) of the predicted normalised speed on the steps whose mean match confidence "
+                        "is at least CONFIDENCE (default 0; AT_ZERO 1: none; default: the exported policy's own, from "
+                        "its card.json, else none)")
     p.add_argument("--kalman", action=argparse.BooleanOptionalAction, default=None,
                    help="smooth the commanded velocity with a Kalman filter (--no-kalman: do not; default: as the "
                         "exported policy's card.json says, else off)")
@@ -106,6 +111,8 @@ def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path 
     if spec.neural and spec.unsure_confidence:
         options_out.update(unsure_confidence=spec.unsure_confidence, unsure_steps=spec.unsure_steps,
                            unsure_after=spec.unsure_after)
+    if spec.neural and spec.adaptive_gain is not None and spec.adaptive_gain[0] != 1.0:
+        options_out["adaptive_gain"] = list(spec.adaptive_gain) + [0.0] * (3 - len(spec.adaptive_gain))
     if spec.kalman:
         options_out.update(kalman_q=spec.kalman_q, kalman_r=spec.kalman_r)
     res = build_results(label or spec.label(), spec.policy, b, results, options_out, loop)
@@ -155,6 +162,11 @@ def run(args) -> int:
         raise UserError(f"--unsure-steps must be at least 1, got {args.unsure_steps}")
     if args.unsure_after is not None and args.unsure_after < 0:
         raise UserError(f"--unsure-after must be at least 0, got {args.unsure_after}")
+    if args.adaptive_gain is not None:
+        from cnstrain.policy import adaptive_gain_error
+
+        if why := adaptive_gain_error(args.adaptive_gain):
+            raise UserError(f"--adaptive-gain: {why}")
     for name in ("kalman_q", "kalman_r"):
         if getattr(args, name) is not None and not getattr(args, name) > 0:
             raise UserError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
@@ -166,7 +178,8 @@ def run(args) -> int:
                           focal_aware=not args.focal_unaware, kalman=args.kalman, kalman_q=args.kalman_q,
                           kalman_r=args.kalman_r, device=args.device, arrive=args.arrive,
                           unsure_confidence=args.unsure_confidence, unsure_steps=args.unsure_steps,
-                          unsure_after=args.unsure_after)
+                          unsure_after=args.unsure_after,
+                          adaptive_gain=None if args.adaptive_gain is None else tuple(args.adaptive_gain))
     s = res["summary"]
     print(f"cnstrain eval: {res['label']} on {res['bench']['name']}: SR {sr_text(s)}, "
           f"TE {pm(s['te_mm']['success'])} mm, RE {pm(s['re_deg']['success'])} deg (successes); "

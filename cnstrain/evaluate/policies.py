@@ -50,6 +50,9 @@ class PolicySpec:
     unsure_steps: int | None = None
     unsure_after: int | None = None
     """The first steps of an episode not counted for ``unsure_confidence``."""
+    adaptive_gain: tuple[float, ...] | None = None
+    """Neural policy: (gain at zero, knee[, least confidence]) of its command's adaptive gain
+    (gain at zero 1: none; None: the exported policy's own, from its card.json)."""
     dt: float = 1.0 / 50.0
     device: str = "cpu"
     torch_threads: int = 1
@@ -79,6 +82,10 @@ class PolicySpec:
             extra.append(f"unsure below {self.unsure_confidence:g}" +
                          (f" for {self.unsure_steps}" if self.unsure_steps else "") +
                          (f" after {self.unsure_after}" if self.unsure_after else ""))
+        if self.neural and self.adaptive_gain is not None and self.adaptive_gain[0] != 1.0:
+            conf = self.adaptive_gain[2] if len(self.adaptive_gain) > 2 else 0.0
+            extra.append(f"gain x{self.adaptive_gain[0]:g} below {self.adaptive_gain[1]:g}" +
+                         (f" at confidence {conf:g}" if conf else ""))
         return base + (f" ({', '.join(extra)})" if extra else "")
 
 
@@ -104,7 +111,7 @@ def make_spec(policy: str, **options) -> PolicySpec:
 def card_spec(policy: str, **options) -> PolicySpec:
     """:func:`make_spec` for a policy run as its exported card says (``cnstrain eval`` and the
     benchmarks): for an exported neural policy, its card.json's arrive threshold, confidence
-    gate and Kalman filter, each where ``options`` leave it None or out."""
+    gate, adaptive gain and Kalman filter, each where ``options`` leave it None or out."""
     opts = {k: v for k, v in options.items() if v is not None}
     spec = make_spec(policy, **opts)
     if not spec.neural:
@@ -115,6 +122,8 @@ def card_spec(policy: str, **options) -> PolicySpec:
     opts.setdefault("arrive", card.arrive)  # its own threshold (0 without a card)
     for key, value in card.unsure_options().items():  # the card's, where not given
         opts.setdefault(key, value)
+    if card.adaptive_gain is not None:
+        opts.setdefault("adaptive_gain", card.adaptive_gain)
     if opts.get("kalman") is None and card.kalman is not None:
         opts["kalman"] = True
     if opts.get("kalman") and card.kalman is not None:
@@ -155,7 +164,8 @@ def build_policy(spec: PolicySpec):
         policy = NeuralPolicy.from_checkpoint(spec.policy, hybrid=spec.hybrid, focal_aware=spec.focal_aware,
                                               device=spec.device, arrive=spec.arrive,
                                               unsure_confidence=spec.unsure_confidence, unsure_steps=spec.unsure_steps,
-                                              unsure_after=spec.unsure_after)
+                                              unsure_after=spec.unsure_after,
+                                              adaptive_gain=spec.adaptive_gain)
     if spec.kalman:
         from .smoothing import KalmanSmoothed
 

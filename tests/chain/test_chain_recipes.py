@@ -181,18 +181,21 @@ def test_a_second_run_of_a_running_chain_is_refused(clean_clone, capsys):
     assert not (state / "steps").exists()
 
 
-def test_an_export_step_stores_the_gate_it_is_given(clean_clone):
-    """``unsure_confidence`` / ``unsure_steps`` / ``unsure_after`` of an export step reach the
-    card (``cnstrain export --unsure-*``), and the policy built from the folder runs with them."""
+def test_an_export_step_stores_the_gate_and_gain_it_is_given(clean_clone):
+    """``unsure_confidence`` / ``unsure_steps`` / ``unsure_after`` and ``adaptive_gain`` of an
+    export step reach the card (``cnstrain export --unsure-*``, ``--adaptive-gain``), and the
+    policy built from the folder runs with them."""
     from cnstrain.policy import NeuralPolicy
 
     path = clean_clone / "gated.toml"
     path.write_text('[[steps]]\nexport = "policies/cpu-P-wide1-plane"\nout = "runs/gated"\nkalman = true\n'
-                    'unsure_confidence = 0.25\nunsure_steps = 4\nunsure_after = 12\n')
+                    'unsure_confidence = 0.25\nunsure_steps = 4\nunsure_after = 12\nadaptive_gain = [3.0, 0.2]\n')
     assert main(["chain", str(path)]) == 0
     card = json.loads((clean_clone / "runs/gated/card.json").read_text())
     assert card["unsure"] == {"confidence": 0.25, "steps": 4, "after": 12} and card["kalman"] == {"q": 1.0, "r": 0.001}
     policy = NeuralPolicy.from_checkpoint(clean_clone / "runs/gated")
     assert (policy.unsure_confidence, policy.unsure_steps, policy.unsure_after) == (0.25, 4, 12)
+    assert card["adaptive_gain"] == {"at_zero": 3.0, "knee": 0.2, "confidence": 0.0}
+    assert policy.adaptive_gain == (3.0, 0.2, 0.0)
     shipped = (ROOT / "policies/cpu-P-wide1-plane/model.safetensors").read_bytes()
     assert (clean_clone / "runs/gated/model.safetensors").read_bytes() == shipped  # the same weights, byte for byte

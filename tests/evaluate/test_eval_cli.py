@@ -191,6 +191,46 @@ def test_an_exported_policys_card_settings_apply_unless_overridden(tmp_path, cap
     assert not (tmp_path / "o").exists()
 
 
+def test_a_cards_adaptive_gain_applies_unless_overridden_and_a_bad_one_is_one_line(tmp_path, capsys):
+    """A card's ``adaptive_gain`` is how the policy runs by default (its label and options say
+    so, and the built policy carries it); ``--adaptive-gain 1 K`` runs it without; a broken card
+    value or a bad option is one line naming the card or the option, with exit 2 and nothing written."""
+    from cnstrain.evaluate.policies import build_policy, card_spec
+    from cnstrain.model import save_model
+    from cnstrain.policy import CardSettings, card_settings
+
+    d = tmp_path / "policy"
+    save_model(_tiny_model(), d / "model.safetensors")
+    (d / "card.json").write_text(json.dumps({"adaptive_gain": {"at_zero": 3.0, "knee": 0.2}}))
+    assert card_settings(d / "model.safetensors") == CardSettings(adaptive_gain=(3.0, 0.2, 0.0))
+    assert build_policy(card_spec(str(d))).adaptive_gain == (3.0, 0.2, 0.0)
+    assert build_policy(card_spec(str(d), adaptive_gain=(1.0, 1.0))).adaptive_gain is None
+    bench = build_benchmark(BenchRecipe(name="t-gain", seed=7, episodes=1, camera=BenchCamera(64, 64),
+                                        loop=LoopConfig(max_steps=3, stop_patience=1)))
+    on = evaluate_policy(str(d), bench, None, workers=1, plots=False)
+    assert on["label"] == "cnsv2 policy (gain x3 below 0.2)" and on["options"]["adaptive_gain"] == [3.0, 0.2, 0.0]
+    off = evaluate_policy(str(d), bench, None, workers=1, plots=False, adaptive_gain=(1.0, 1.0))
+    assert off["label"] == "cnsv2 policy" and "adaptive_gain" not in off["options"]
+    m = write_manifest(bench, tmp_path / "t-gain.json")
+    o = tmp_path / "o"
+    assert main(["eval", "--policy", str(d), "--bench", str(m), "--out", str(o), "--no-progress", "--no-plots",
+                 "--adaptive-gain", "2", "0.5"]) == 0
+    assert json.loads((o / "results.json").read_text())["options"]["adaptive_gain"] == [2.0, 0.5, 0.0]
+    (d / "card.json").write_text(json.dumps({"adaptive_gain": {"at_zero": 3.0, "knee": 0.2, "confidence": 0.4}}))
+    assert evaluate_policy(str(d), bench, None, workers=1, plots=False)["label"] == \
+        "cnsv2 policy (gain x3 below 0.2 at confidence 0.4)"
+    assert main(["eval", "--policy", str(d), "--bench", str(m), "--out", str(tmp_path / "x"), "--adaptive-gain",
+                 "0.5", "0.2"]) == 2
+    for bad in ({"at_zero": 3.0}, {"at_zero": 3.0, "knee": -0.2}, {"at_zero": "x", "knee": 0.2},
+                {"at_zero": 3.0, "knee": 0.2, "confidence": 1.0}):
+        (d / "card.json").write_text(json.dumps({"adaptive_gain": bad}))
+        assert main(["eval", "--policy", str(d), "--bench", str(m), "--out", str(tmp_path / "x"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 5 and "--adaptive-gain" in err[0] and "gain at zero must be in [1, 100]" in err[0]
+    assert all(str(d / "card.json") in line and "adaptive_gain" in line for line in err[1:])
+    assert not (tmp_path / "x").exists()
+
+
 def test_results_of_a_recipe_with_overrides_name_them_and_rebuild_their_scenes(tmp_path, capsys):
     """A bench recipe run with --set: results.json names the recipe and the overrides, and
     --by-scene on those results without their scene fields builds the same episodes again."""

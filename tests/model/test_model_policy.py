@@ -57,6 +57,43 @@ def test_arrive_holds_still_below_the_predicted_speed_and_only_there(model):
         NeuralPolicy(model, arrive=-1.0)
 
 
+@pytest.mark.parametrize("hybrid", [True, False])
+def test_an_adaptive_gain_multiplies_the_command_by_its_closed_form(model, hybrid):
+    """``adaptive_gain`` (gain at zero a, knee k): the command is the ungained one times
+    1 + (a - 1) exp(-|v_norm| / k) of the network's own normalised speed, so a knee far above the
+    speed gives nearly a, one far below gives the command as it was; gain at zero 1 is none, and
+    the arrival threshold still reads the predicted speed, not the gained command. With a least
+    confidence above the step's mean match confidence the command is as it was."""
+    import math
+
+    obs = observation(seed=4)
+    plain = NeuralPolicy(model, hybrid=hybrid)
+    v = plain.act(obs)
+    speed = float(np.linalg.norm(plain.last.v_norm))
+    assert speed > 0 and np.linalg.norm(v) > 0
+    for a, k in ((3.0, 0.2), (5.0, speed), (2.0, speed * 1e-3), (4.0, speed * 1e3)):
+        gained = NeuralPolicy(model, hybrid=hybrid, adaptive_gain=(a, k)).act(obs)
+        np.testing.assert_allclose(gained, v * (1.0 + (a - 1.0) * math.exp(-speed / k)), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(NeuralPolicy(model, hybrid=hybrid, adaptive_gain=(2.0, speed * 1e-3)).act(obs), v,
+                               rtol=1e-12)
+    np.testing.assert_allclose(NeuralPolicy(model, hybrid=hybrid, adaptive_gain=(4.0, speed * 1e3)).act(obs), 4 * v,
+                               rtol=1e-3)
+    conf = plain.last_confidence
+    assert 0.0 < conf < 1.0
+    np.testing.assert_allclose(NeuralPolicy(model, hybrid=hybrid, adaptive_gain=(3.0, 0.2, conf * 0.999)).act(obs),
+                               v * (1.0 + 2.0 * math.exp(-speed / 0.2)), rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(NeuralPolicy(model, hybrid=hybrid, adaptive_gain=(3.0, 0.2, conf * 1.001)).act(obs), v)
+    assert NeuralPolicy(model, adaptive_gain=(3.0, 0.2)).adaptive_gain == (3.0, 0.2, 0.0)
+    assert NeuralPolicy(model, adaptive_gain=(1.0, 0.5)).adaptive_gain is None
+    np.testing.assert_array_equal(NeuralPolicy(model, hybrid=hybrid, adaptive_gain=(1.0, 0.5)).act(obs), v)
+    assert np.array_equal(NeuralPolicy(model, hybrid=hybrid, adaptive_gain=(5.0, 1.0), arrive=speed * 1.01).act(obs),
+                          np.zeros(6))
+    for bad in ((0.5, 0.2), (3.0, 0.0), (3.0, -1.0), (3.0, float("inf")), (float("nan"), 0.2), (3.0,),
+                (3.0, 0.2, 1.0), (3.0, 0.2, -0.1), (3.0, 0.2, 0.1, 0.1)):
+        with pytest.raises(ValueError, match="adaptive gain"):
+            NeuralPolicy(model, adaptive_gain=bad)
+
+
 @pytest.mark.parametrize("switch", [True, False])
 def test_hybrid_switch_branches(model, monkeypatch, switch):
     monkeypatch.setattr(policy_module, "use_hybrid", lambda *a: switch)

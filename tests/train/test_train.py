@@ -447,6 +447,19 @@ def test_export_writes_the_model_card_from_the_card(dataset, tmp_path, monkeypat
     # With new settings of how it runs, what was measured of it no longer holds.
     searched = export_policy(out, tmp_path / "searched", model_settings=["rotation_search=true"])
     assert "Not evaluated in closed loop yet" in (searched / "README.md").read_text()
+    # So with another setting of how it acts: an adaptive gain (the network's validation still holds).
+    gained = export_policy(out, tmp_path / "gained", kalman=(1.0, 1e-3), adaptive_gain=(3.0, 0.2))
+    gained_card = json.loads((gained / "card.json").read_text())
+    assert gained_card["adaptive_gain"] == {"at_zero": 3.0, "knee": 0.2, "confidence": 0.0} and gained_card["closed_loop"] == []
+    assert gained_card["validation"] == card["validation"]
+    assert "Not evaluated in closed loop yet" in (gained / "README.md").read_text()
+    assert "an adaptive gain on its command, x3 near the goal" in (gained / "README.md").read_text()
+    assert "adaptive_gain" not in json.loads((export_policy(gained, tmp_path / "ungained", kalman=(1.0, 1e-3),
+                                                            adaptive_gain=(1.0, 0.2)) / "card.json").read_text())
+    from cnstrain.cli import main
+
+    assert main(["export", str(out), "--out", str(tmp_path / "bad"), "--adaptive-gain", "3", "0"]) == 2
+    assert not (tmp_path / "bad").exists()
     pretrained = model_card(card, {"model": {"pretrained_backbone": "w/vit.safetensors", "pretrained_kind": "timm-vit-b16"}},
                             "p")
     assert "`w/vit.safetensors`" in pretrained and "licence of that file's source" in pretrained
