@@ -178,6 +178,7 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
     from .model import load_model
     from .model.serialization import save_model
     from .model_card import model_card
+    from .policy import adaptive_gain_values
     from .train import read_metrics
 
     run, out = Path(run), Path(out)
@@ -234,9 +235,9 @@ def export_policy(run: str | Path, out: str | Path, results: list[str] = (), hal
         card["unsure"] = {"confidence": float(unsure[0]), "steps": int(unsure[1]), "after": int(unsure[2])}
     if kalman is not None:
         card["kalman"] = {"q": float(kalman[0]), "r": float(kalman[1])}
-    if adaptive_gain is not None and float(adaptive_gain[0]) != 1.0:
-        card["adaptive_gain"] = {"at_zero": float(adaptive_gain[0]), "knee": float(adaptive_gain[1]),
-                                 "confidence": float(adaptive_gain[2]) if len(adaptive_gain) > 2 else 0.0}
+    gain = None if adaptive_gain is None else adaptive_gain_values(adaptive_gain)
+    if gain is not None and gain[0] != 1.0:
+        card["adaptive_gain"] = dict(zip(("at_zero", "knee", "confidence"), gain))
     if src is not None and not new_settings and all(card.get(k) == src.get(k) for k in CLOSED_LOOP_SETTINGS):
         card["closed_loop"] = card["closed_loop"] or src.get("closed_loop", [])  # it runs as before
     if model_settings:
@@ -300,10 +301,13 @@ def run(args) -> int:
     if not 0.0 <= args.unsure_confidence < 1.0 or args.unsure_steps < 1 or args.unsure_after < 0:
         raise UserError(f"--unsure-confidence must be in [0, 1), --unsure-steps at least 1 and --unsure-after at least 0, "
                         f"got {args.unsure_confidence}, {args.unsure_steps} and {args.unsure_after}")
-    from .policy import adaptive_gain_error
+    from .policy import adaptive_gain_values
 
-    if args.adaptive_gain is not None and (why := adaptive_gain_error(args.adaptive_gain)):
-        raise UserError(f"--adaptive-gain: {why}")
+    if args.adaptive_gain is not None:
+        try:
+            adaptive_gain_values(args.adaptive_gain)
+        except ValueError as e:
+            raise UserError(f"--adaptive-gain: {e}") from None
     kalman = (args.kalman_q, args.kalman_r) if args.kalman else None
     unsure = (args.unsure_confidence, args.unsure_steps, args.unsure_after) if args.unsure_confidence else None
     out = export_policy(args.run, args.out, args.results, half=not args.fp32, arrive=args.arrive, unsure=unsure,

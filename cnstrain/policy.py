@@ -96,32 +96,33 @@ def card_settings(weights: Path) -> CardSettings:
         if unsure is not None and any(isinstance(n, bool) or not isinstance(n, int) for n in unsure[1:]):
             raise TypeError
         g = d.get("adaptive_gain")
-        gain = None if g is None else (float(g["at_zero"]), float(g["knee"]), float(g.get("confidence", 0.0)))
+        gain = None if g is None else adaptive_gain_values((g["at_zero"], g["knee"], g.get("confidence", 0.0)))
     except (ValueError, TypeError, AttributeError, KeyError):
         raise UserError("card.json: not a policy card (bad JSON, arrive, kalman, unsure or adaptive_gain value)",
                         card) from None
     if (not 0.0 <= arrive < 10.0 or (kalman is not None and not (kalman[0] > 0 and kalman[1] > 0))
-            or (unsure is not None and not (0.0 < unsure[0] < 1.0 and unsure[1] >= 1 and unsure[2] >= 0))
-            or (gain is not None and adaptive_gain_error(gain))):
+            or (unsure is not None and not (0.0 < unsure[0] < 1.0 and unsure[1] >= 1 and unsure[2] >= 0))):
         raise UserError("card.json: arrive must be in [0, 10), kalman's q and r positive, unsure's confidence in "
-                        "(0, 1), its steps at least 1 and its after at least 0, adaptive_gain's at_zero in "
-                        "[1, 100], its knee positive and its confidence in [0, 1)", card)
+                        "(0, 1), its steps at least 1 and its after at least 0", card)
     return CardSettings(arrive, kalman, unsure, gain)
 
 
-def adaptive_gain_error(gain) -> str | None:
-    """Why ``gain`` (gain at zero, knee[, least confidence]) is not an adaptive gain (None if it is one)."""
+def adaptive_gain_values(gain) -> tuple[float, float, float]:
+    """``gain`` (gain at zero, knee[, least confidence]) as (gain at zero, knee, least
+    confidence), the least confidence 0 where not given; ValueError saying why if it is not an
+    adaptive gain."""
     try:
         values = [float(x) for x in gain]
         if len(values) not in (2, 3):
             raise ValueError
     except (TypeError, ValueError):
-        return f"adaptive gain must be two or three numbers (gain at zero, knee, least confidence), got {gain!r}"
+        raise ValueError(f"adaptive gain must be two or three numbers (gain at zero, knee, least confidence), "
+                         f"got {gain!r}") from None
     at_zero, knee, confidence = (values + [0.0])[:3]
     if not (1.0 <= at_zero <= 100.0 and 0.0 < knee < float("inf") and 0.0 <= confidence < 1.0):
-        return (f"adaptive gain's gain at zero must be in [1, 100], its knee positive and its least confidence in "
-                f"[0, 1), got {at_zero:g}, {knee:g} and {confidence:g}")
-    return None
+        raise ValueError(f"adaptive gain's gain at zero must be in [1, 100], its knee positive and its least "
+                         f"confidence in [0, 1), got {at_zero:g}, {knee:g} and {confidence:g}")
+    return at_zero, knee, confidence
 
 
 def adaptive_gain_factor(speed: float, at_zero: float, knee: float) -> float:
@@ -184,9 +185,7 @@ class NeuralPolicy:
                              f"got {unsure_confidence}, {unsure_steps} and {unsure_after}")
         self.unsure_confidence, self.unsure_steps = float(unsure_confidence), int(unsure_steps)
         self.unsure_after = int(unsure_after)
-        if adaptive_gain is not None and (why := adaptive_gain_error(adaptive_gain)):
-            raise ValueError(why)
-        gain = None if adaptive_gain is None else tuple([float(x) for x in adaptive_gain] + [0.0])[:3]
+        gain = None if adaptive_gain is None else adaptive_gain_values(adaptive_gain)
         self.adaptive_gain = None if gain is None or gain[0] == 1.0 else gain  # at zero 1: none
         self._doubtful = 0  # steps in a row with the mean confidence below unsure_confidence
         self.last_failed = False  # the last step held still: the policy does not trust its estimate

@@ -112,7 +112,7 @@ def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path 
         options_out.update(unsure_confidence=spec.unsure_confidence, unsure_steps=spec.unsure_steps,
                            unsure_after=spec.unsure_after)
     if spec.neural and spec.adaptive_gain is not None and spec.adaptive_gain[0] != 1.0:
-        options_out["adaptive_gain"] = list(spec.adaptive_gain) + [0.0] * (3 - len(spec.adaptive_gain))
+        options_out["adaptive_gain"] = list(spec.adaptive_gain)
     if spec.kalman:
         options_out.update(kalman_q=spec.kalman_q, kalman_r=spec.kalman_r)
     res = build_results(label or spec.label(), spec.policy, b, results, options_out, loop)
@@ -163,10 +163,12 @@ def run(args) -> int:
     if args.unsure_after is not None and args.unsure_after < 0:
         raise UserError(f"--unsure-after must be at least 0, got {args.unsure_after}")
     if args.adaptive_gain is not None:
-        from cnstrain.policy import adaptive_gain_error
+        from cnstrain.policy import adaptive_gain_values
 
-        if why := adaptive_gain_error(args.adaptive_gain):
-            raise UserError(f"--adaptive-gain: {why}")
+        try:
+            adaptive_gain_values(args.adaptive_gain)
+        except ValueError as e:
+            raise UserError(f"--adaptive-gain: {e}") from None
     for name in ("kalman_q", "kalman_r"):
         if getattr(args, name) is not None and not getattr(args, name) > 0:
             raise UserError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")

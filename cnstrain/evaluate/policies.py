@@ -50,8 +50,8 @@ class PolicySpec:
     unsure_steps: int | None = None
     unsure_after: int | None = None
     """The first steps of an episode not counted for ``unsure_confidence``."""
-    adaptive_gain: tuple[float, ...] | None = None
-    """Neural policy: (gain at zero, knee[, least confidence]) of its command's adaptive gain
+    adaptive_gain: tuple[float, float, float] | None = None
+    """Neural policy: (gain at zero, knee, least confidence) of its command's adaptive gain
     (gain at zero 1: none; None: the exported policy's own, from its card.json)."""
     dt: float = 1.0 / 50.0
     device: str = "cpu"
@@ -83,9 +83,8 @@ class PolicySpec:
                          (f" for {self.unsure_steps}" if self.unsure_steps else "") +
                          (f" after {self.unsure_after}" if self.unsure_after else ""))
         if self.neural and self.adaptive_gain is not None and self.adaptive_gain[0] != 1.0:
-            conf = self.adaptive_gain[2] if len(self.adaptive_gain) > 2 else 0.0
-            extra.append(f"gain x{self.adaptive_gain[0]:g} below {self.adaptive_gain[1]:g}" +
-                         (f" at confidence {conf:g}" if conf else ""))
+            at_zero, knee, conf = self.adaptive_gain
+            extra.append(f"gain x{at_zero:g} below {knee:g}" + (f" at confidence {conf:g}" if conf else ""))
         return base + (f" ({', '.join(extra)})" if extra else "")
 
 
@@ -113,6 +112,10 @@ def card_spec(policy: str, **options) -> PolicySpec:
     benchmarks): for an exported neural policy, its card.json's arrive threshold, confidence
     gate, adaptive gain and Kalman filter, each where ``options`` leave it None or out."""
     opts = {k: v for k, v in options.items() if v is not None}
+    if "adaptive_gain" in opts:  # (gain at zero, knee[, least confidence]) -> all three
+        from cnstrain.policy import adaptive_gain_values
+
+        opts["adaptive_gain"] = adaptive_gain_values(opts["adaptive_gain"])
     spec = make_spec(policy, **opts)
     if not spec.neural:
         return spec
