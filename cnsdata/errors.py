@@ -8,6 +8,7 @@ else is printed, so a user never sees a traceback for their own mistake.
 
 from __future__ import annotations
 
+import errno
 import functools
 import sys
 from pathlib import Path
@@ -35,8 +36,23 @@ class ShardError(UserError):
     """A shard that cannot be read: truncated, corrupt, or of the wrong format."""
 
 
+STORAGE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG, errno.EACCES, errno.EPERM})
+"""The errors of the storage a command writes to (a full disk, a quota, a read-only or
+forbidden folder): the user's machine to fix, not a bug, so one line rather than a traceback."""
+
+
+def storage_message(exc: OSError) -> str:
+    """The one line of a storage error: the file, what went wrong, what to do. Every writer of
+    the project writes through a temporary file renamed into place (cnsdata.fileio), so what was
+    written before is whole and a run of the same command again goes on or starts over."""
+    where = f"{exc.filename}: " if exc.filename else ""
+    return (f"{where}{exc.strerror or exc}; what was written before is kept; "
+            "free space (or fix the cause) and run the same command again")
+
+
 def report_user_errors(prog: str) -> Callable[[F], F]:
-    """Decorate a CLI entry point: a :class:`UserError` becomes one line and exit 2."""
+    """Decorate a CLI entry point: a :class:`UserError`, or an OSError of the storage it writes
+    to (:data:`STORAGE_ERRNOS`), becomes one line and exit 2."""
 
     def wrap(fn: F) -> F:
         @functools.wraps(fn)
@@ -45,6 +61,11 @@ def report_user_errors(prog: str) -> Callable[[F], F]:
                 return fn(*args, **kwargs)
             except UserError as exc:
                 print(f"{prog}: error: {exc}", file=sys.stderr)
+                return EXIT_USER_ERROR
+            except OSError as exc:
+                if exc.errno not in STORAGE_ERRNOS:
+                    raise
+                print(f"{prog}: error: {storage_message(exc)}", file=sys.stderr)
                 return EXIT_USER_ERROR
             except KeyboardInterrupt:
                 print(f"{prog}: interrupted", file=sys.stderr)

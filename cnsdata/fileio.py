@@ -58,7 +58,8 @@ def atomic_output(path: str | Path, durable: bool = True, suffix: str = ".tmp") 
     """Write ``path`` all at once or not at all: yields a temporary file in the same folder
     (hidden, named ``.NAME.XXXX`` + ``suffix``) for the caller to fill; when the block ends
     normally the file is made world-readable and renamed over ``path``, and when it raises,
-    the temporary file is deleted and ``path`` keeps whatever it held before.
+    the temporary file is deleted and ``path`` keeps whatever it held before (an OSError that
+    names no file, as a failed write does, is given ``path`` as its file name).
 
     ``durable`` (the default) fsyncs the file before the rename and the folder after it, so a
     crash or power loss leaves the old content or the new, never a truncated file. Pass
@@ -75,8 +76,10 @@ def atomic_output(path: str | Path, durable: bool = True, suffix: str = ".tmp") 
             fsync_file(tmp)
         os.chmod(tmp, 0o644)  # mkstemp makes the file private; caches and manifests are not
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError) and exc.filename is None:  # a failed write names no file: this one
+            exc.filename = str(path)
         raise
     if durable:
         fsync_dir(path.parent)
@@ -101,3 +104,22 @@ def atomic_write_bytes(path: str | Path, data: bytes, durable: bool = True) -> P
 def atomic_write_text(path: str | Path, text: str, durable: bool = True) -> Path:
     """Replace ``path`` by ``text`` (UTF-8) through :func:`atomic_output` (same contract)."""
     return atomic_write_bytes(path, text.encode("utf-8"), durable)
+
+
+def save_figure(fig, path: str | Path, **kwargs) -> Path:
+    """Write the matplotlib figure ``fig`` to ``path`` through :func:`atomic_output` (same
+    contract; the format is ``path``'s extension). ``kwargs`` go to ``savefig``."""
+    path = Path(path)
+    with atomic_output(path, suffix=path.suffix) as tmp:
+        fig.savefig(tmp, format=path.suffix.lstrip(".") or None, **kwargs)
+    return path
+
+
+def save_npz(path: str | Path, **arrays) -> Path:
+    """numpy's compressed archive of ``arrays`` at ``path`` through :func:`atomic_output`
+    (same contract)."""
+    import numpy as np
+
+    with atomic_output(path, suffix=".npz") as tmp:
+        np.savez_compressed(tmp, **arrays)
+    return Path(path)

@@ -19,6 +19,7 @@ import numpy as np
 
 from cnsdata.config import add_set_argument, apply_overrides, from_dict, read_toml
 from cnsdata.errors import UserError
+from cnsdata.fileio import atomic_write_text, save_figure
 
 from .recipe import load_train_recipe
 from .train import fit, read_metrics
@@ -108,7 +109,7 @@ def write_outputs(out: Path, recipe: AblationRecipe, runs, report_steps, summary
         "runs": {v: {str(s): str(p) for s, p in d.items()} for v, d in runs.items()},
         "table": summary["table"],
     }
-    (out / "ablation.json").write_text(json.dumps(data, indent=1) + "\n")
+    atomic_write_text(out / "ablation.json", json.dumps(data, indent=1) + "\n")
     lines = [f"# Ablation {recipe.name}", "", f"Seeds: {', '.join(map(str, recipe.seeds))}. Mean ± std over seeds; "
              f"training loss smoothed over {recipe.smooth} logged points.", ""]
     titles = {"train_loss": "training loss", "val_loss": "validation loss",
@@ -121,7 +122,7 @@ def write_outputs(out: Path, recipe: AblationRecipe, runs, report_steps, summary
             cells = [f"{t[kind][str(s)]['mean']:.4f} ± {t[kind][str(s)]['std']:.4f}" if str(s) in t[kind] else "–" for s in report_steps]
             lines.append(f"| {variant} | " + " | ".join(cells) + " |")
         lines.append("")
-    (out / "ablation.md").write_text("\n".join(lines))
+    atomic_write_text(out / "ablation.md", "\n".join(lines))
     fig, axes = plt.subplots(1, 3, figsize=(18, 4))
     for (variant, by_seed), color in zip(summary["curves"].items(), plt.rcParams["axes.prop_cycle"].by_key()["color"]):
         for ax, idx in ((axes[0], (0, 1)), (axes[1], (2, 3)), (axes[2], (2, 4))):
@@ -140,8 +141,10 @@ def write_outputs(out: Path, recipe: AblationRecipe, runs, report_steps, summary
         ax.legend()
     fig.suptitle(f"{recipe.name}: mean over {len(recipe.seeds)} seeds, band = min..max")
     fig.tight_layout()
-    fig.savefig(out / "ablation.png", dpi=100)
-    plt.close(fig)
+    try:
+        save_figure(fig, out / "ablation.png", dpi=100)
+    finally:
+        plt.close(fig)
     return [out / "ablation.json", out / "ablation.md", out / "ablation.png"]
 
 

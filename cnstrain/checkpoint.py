@@ -17,6 +17,7 @@ files and plots stay in the local run directory.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import shutil
@@ -25,7 +26,7 @@ from pathlib import Path
 import torch
 
 from cnsdata.errors import UserError
-from cnsdata.fileio import fsync_dir, fsync_file
+from cnsdata.fileio import atomic_write_bytes, fsync_dir, fsync_file
 
 MARKER = "COMPLETE"
 PREFIX = "step-"
@@ -96,6 +97,13 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+def _torch_bytes(obj) -> bytes:
+    """``obj`` as torch.save writes it."""
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return buf.getvalue()
+
+
 def save_checkpoint(run_dir: str | Path, step: int, model, optimizer, scaler, trainer_state: dict) -> Path:
     """Write checkpoint ``step`` atomically; returns its folder."""
     from .model import save_model
@@ -107,14 +115,22 @@ def save_checkpoint(run_dir: str | Path, step: int, model, optimizer, scaler, tr
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
-    save_model(model, tmp / "model.safetensors")
-    torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
-    if scaler is not None and scaler.is_enabled():
-        torch.save(scaler.state_dict(), tmp / "scaler.pt")
-    torch.save(rng_state(), tmp / "rng.pt")
-    (tmp / "trainer.json").write_text(json.dumps(trainer_state, indent=1, sort_keys=True))
-    (tmp / MARKER).write_text(f"{step}\n")
-    _fsync_tree(tmp)
+    try:
+        save_model(model, tmp / "model.safetensors")
+        # torch.save straight to a file on a full disk raises an unnamed RuntimeError; through
+        # bytes, a failed write is an OSError naming its file
+        atomic_write_bytes(tmp / "optimizer.pt", _torch_bytes(optimizer.state_dict()), durable=False)
+        if scaler is not None and scaler.is_enabled():
+            atomic_write_bytes(tmp / "scaler.pt", _torch_bytes(scaler.state_dict()), durable=False)
+        atomic_write_bytes(tmp / "rng.pt", _torch_bytes(rng_state()), durable=False)
+        atomic_write_bytes(tmp / "trainer.json", json.dumps(trainer_state, indent=1, sort_keys=True).encode(), durable=False)
+        atomic_write_bytes(tmp / MARKER, f"{step}\n".encode(), durable=False)
+        _fsync_tree(tmp)
+    except BaseException as exc:  # nothing half-written stays; the earlier checkpoints are untouched
+        shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(exc, OSError):
+            exc.filename = str(final)  # the checkpoint that could not be written, not its temporary folder
+        raise
     if final.exists():  # an earlier, superseded write of the same step
         shutil.rmtree(final)
     os.replace(tmp, final)  # a folder: written whole above, renamed into place here

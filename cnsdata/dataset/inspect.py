@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ..fileio import atomic_write_text, save_figure
 from ..geometry import relative_pose, rotvec
 from ..storage import add_storage_argument, open_root, parse_storage_options
 from .manifest import read_manifest, shard_file
@@ -147,7 +148,7 @@ def write_report(dataset_dir: str | Path, out_dir: str | Path, data: dict, pairs
     out.mkdir(parents=True, exist_ok=True)
     written = []
     p = out / "summary.json"
-    p.write_text(json.dumps(data["summary"], indent=1) + "\n")
+    atomic_write_text(p, json.dumps(data["summary"], indent=1) + "\n")
     written.append(p)
     refs = data["refs"]
     if refs:
@@ -188,8 +189,10 @@ def write_report(dataset_dir: str | Path, out_dir: str | Path, data: dict, pairs
         fig.suptitle(f"{data['summary']['name']}: {data['summary']['samples']} samples", fontsize=11)
         fig.tight_layout()
         p = out / "histograms.png"
-        fig.savefig(p, dpi=90)
-        plt.close(fig)
+        try:
+            save_figure(fig, p, dpi=90)
+        finally:
+            plt.close(fig)
         written.append(p)
     return written
 

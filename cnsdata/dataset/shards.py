@@ -334,8 +334,11 @@ class ShardWriter:
         return self.sha256
 
     def abort(self) -> None:
+        """Drop the shard: close the file and remove the partial one."""
         try:
             self._file.close()
+        except OSError:
+            pass  # on a full disk the close's flush fails too; the partial file goes either way
         finally:
             if self.partial is not None:
                 self.partial.unlink(missing_ok=True)
@@ -345,10 +348,21 @@ class ShardWriter:
 
     def __exit__(self, exc_type, exc, tb):
         if exc_type is None:
-            self.close()
+            try:
+                self.close()
+            except BaseException as failed:  # nothing named NAME, nothing partial left
+                self.abort()
+                self._name(failed)
+                raise
         else:
             self.abort()
+            self._name(exc)
         return False
+
+    def _name(self, exc: BaseException) -> None:
+        """A failed write names no file (the mcap writer's flush): name the shard it was for."""
+        if isinstance(exc, OSError) and exc.filename is None:
+            exc.filename = str(self.path) if self.path is not None else self._store[1]
 
 
 # ----------------------------------------------------------------------------------- reading

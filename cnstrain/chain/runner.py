@@ -207,9 +207,12 @@ class Chain:
         self.line(step, f"running `{shlex.join(step.argv)}` (log {log})")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         t0 = time.monotonic()
-        with open(log, "a") as f:
-            f.write(f"== {datetime.datetime.now().isoformat(timespec='seconds')}: {record.command}\n")
-            f.flush()
+        with open(log, "ab", buffering=0) as f:  # unbuffered: a failed write fails here, not again at close
+            try:
+                f.write(f"== {datetime.datetime.now().isoformat(timespec='seconds')}: {record.command}\n".encode())
+            except OSError as exc:  # a full disk: name the log, as the step's own writes name theirs
+                exc.filename = exc.filename or str(log)
+                raise
             proc = subprocess.Popen([sys.executable, "-m", *step.argv], stdout=f, stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL, env=env)
             rc = _wait(proc)

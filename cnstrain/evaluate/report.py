@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from cnsdata.errors import UserError
+from cnsdata.fileio import atomic_write_text, save_figure, save_npz
 
 from .loop import SPEED_RATIO_COSINE, EpisodeResult
 from .metrics import OBJECT_BIN_LABELS, ground_order, scene_traits, success_by_initial_re, success_by_scene, summarise
@@ -124,8 +125,10 @@ def plot_trajectories(results: list[EpisodeResult], bench, path: Path, max_paths
     ax.set_title("camera paths (o start, * desired, x scene centre)")
     ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        save_figure(fig, path, dpi=110)
+    finally:
+        plt.close(fig)
 
 
 def plot_errors(results: list[EpisodeResult], dt: float, path: Path, max_curves: int = 20) -> None:
@@ -154,8 +157,10 @@ def _finish(fig, axes, xlabel: str, title: str, path: Path) -> None:
         a.grid(True, which="both", alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        save_figure(fig, path, dpi=110)
+    finally:
+        plt.close(fig)
 
 
 def plot_diagnostics(results: list[EpisodeResult], path: Path, max_episodes: int = 6) -> None:
@@ -190,10 +195,10 @@ def plot_diagnostics(results: list[EpisodeResult], path: Path, max_episodes: int
 def write_outputs(out_dir: str | Path, res: dict, results: list[EpisodeResult], bench, plots: bool = True) -> Path:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(res, indent=1) + "\n")
-    (out / "results.md").write_text(results_markdown(res))
+    atomic_write_text(out / "results.json", json.dumps(res, indent=1) + "\n")
+    atomic_write_text(out / "results.md", results_markdown(res))
     keys = ("positions", "errors", "velocities", "expert", "confidence")
-    np.savez_compressed(out / "trajectories.npz", **{f"ep{r.index:04d}_{k}": getattr(r, k) for r in results for k in keys})
+    save_npz(out / "trajectories.npz", **{f"ep{r.index:04d}_{k}": getattr(r, k) for r in results for k in keys})
     if plots:
         plot_trajectories(results, bench, out / "trajectories-3d.png")
         plot_errors(results, bench.recipe.loop.dt, out / "errors.png")

@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from cnsdata.fileio import atomic_write_text
+from cnsdata.fileio import atomic_write_text, save_figure
 
 
 class RunLog:
@@ -35,8 +35,12 @@ class RunLog:
     def write(self, row: dict) -> None:
         if not self.enabled:
             return
-        with open(self.path, "a") as f:
-            f.write(json.dumps(row, sort_keys=True) + "\n")
+        try:
+            with open(self.path, "a") as f:
+                f.write(json.dumps(row, sort_keys=True) + "\n")
+        except OSError as exc:  # a full disk: a row cut short is left out on resume (_complete_lines)
+            exc.filename = exc.filename or str(self.path)
+            raise
         if self.tb is not None:
             for k, v in row.items():
                 if k != "step" and isinstance(v, (int, float)):
@@ -99,6 +103,8 @@ def plot_losses(run_dir: Path) -> Path | None:
     fig.tight_layout()
     out = run_dir / "plots" / "loss.png"
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=90)
-    plt.close(fig)
+    try:
+        save_figure(fig, out, dpi=90)
+    finally:
+        plt.close(fig)
     return out

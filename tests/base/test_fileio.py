@@ -1,11 +1,17 @@
-"""cnsdata.fileio's atomic writes: the new content lands whole, a failure keeps the old."""
+"""cnsdata.fileio's atomic writes: the new content lands whole, a failure keeps the old and names
+the file; a storage error at the command line is one line."""
 
+import contextlib
+import errno
 import os
+import resource
+import signal
 import stat
 
 import pytest
 
-from cnsdata.fileio import atomic_output, atomic_write_bytes, atomic_write_text
+from cnsdata.errors import report_user_errors
+from cnsdata.fileio import atomic_output, atomic_write_bytes, atomic_write_text, save_figure, save_npz
 
 
 def _names(folder):
@@ -62,3 +68,69 @@ def test_temporary_name_is_hidden_with_the_suffix_asked(tmp_path):
         tmp.write_text("#usda 1.0\n")
     assert path.read_text() == "#usda 1.0\n"
     assert _names(tmp_path) == ["scene.usda"]
+
+
+@contextlib.contextmanager
+def file_size_limit(nbytes: int):
+    """A real write failure: files of this process may not grow past ``nbytes`` (RLIMIT_FSIZE;
+    the write fails with EFBIG, as one on a full disk fails with ENOSPC), SIGXFSZ ignored."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    old = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+        signal.signal(signal.SIGXFSZ, old)
+
+
+def test_a_write_the_disk_refuses_keeps_the_old_file_and_names_it(tmp_path):
+    path = tmp_path / "results.json"
+    atomic_write_text(path, "old\n")
+    with pytest.raises(OSError) as failed:
+        with file_size_limit(1000):
+            atomic_write_bytes(path, b"x" * 5000)
+    assert failed.value.errno == errno.EFBIG and failed.value.filename == str(path)  # the write itself named none
+    assert path.read_text() == "old\n"
+    assert _names(tmp_path) == ["results.json"]
+
+
+def test_figures_and_arrays_land_whole_or_not_at_all(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots()
+    ax.plot(np.arange(100) ** 0.5)
+    png = save_figure(fig, tmp_path / "plot.png", dpi=60)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"  # the format is the extension's
+    arrays = {"a": np.arange(7.0), "b": np.eye(3)}
+    npz = save_npz(tmp_path / "t.npz", **arrays)
+    with np.load(npz) as got:
+        assert set(got.files) == {"a", "b"} and all(np.array_equal(got[k], v) for k, v in arrays.items())
+    before = png.read_bytes()
+    with pytest.raises(OSError) as failed:
+        with file_size_limit(len(before) // 2):
+            save_figure(fig, png, dpi=60)
+    plt.close(fig)
+    assert failed.value.filename == str(png) and png.read_bytes() == before
+    assert _names(tmp_path) == ["plot.png", "t.npz"]
+
+
+def test_a_storage_error_is_one_line_and_exit_2_and_a_bug_stays_a_traceback(capsys):
+    @report_user_errors("cnsdata")
+    def full():
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), "/data/run/checkpoints/step-00000004")
+
+    assert full() == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith("cnsdata: error: /data/run/checkpoints/step-00000004: No space left")
+
+    @report_user_errors("cnsdata")
+    def bug():
+        raise OSError(errno.EBADF, os.strerror(errno.EBADF))
+
+    with pytest.raises(OSError):
+        bug()

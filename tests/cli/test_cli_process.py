@@ -3,6 +3,7 @@ shown, and a Ctrl-C that ends in one line and exit 130."""
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -92,3 +93,55 @@ def test_ctrl_c_with_workers_is_one_line_and_exit_130(tmp_path):
     assert proc.returncode == 130, stderr[-2000:]
     assert stderr.strip().splitlines() == ["cnsdata: interrupted"], stderr[-2000:]
     assert "Traceback" not in stdout
+
+
+def _limited(nbytes: int):
+    """For a child process: files may not grow past ``nbytes`` (a real write failure, EFBIG,
+    where a full disk gives ENOSPC; SIGXFSZ ignored so the write fails instead of killing)."""
+    import resource
+
+    def preexec():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+    return preexec
+
+
+def test_a_refused_checkpoint_is_one_line_keeps_the_earlier_ones_and_the_run_resumes(tmp_path):
+    """tiny-P's checkpoint holds a 1.6 MB model and a 3.2 MB optimizer state: with files
+    limited to 2 MB the step-4 checkpoint cannot be written. The step-2 one stays as it was,
+    nothing half-written is left, and the same command with room again resumes from step 2 to
+    the weights the run made without the failure."""
+    data = tmp_path / "d"
+    assert _cnsdata("generate", TINY, "--out", data, "--workers", "1", "--no-progress", *SMALL).returncode == 0
+
+    def fit(steps, **kwargs):
+        return subprocess.run([sys.executable, "-m", "cnstrain", "fit", str(ROOT / "recipes/train/tiny-P.toml"),
+                               "--run-dir", str(tmp_path / "run"), "--no-progress", "--set", f'data.sources=[{{path="{data}"}}]',
+                               "--set", f"train.steps={steps}", "--set", "train.checkpoint_every=2", "--set", "train.batch_size=2",
+                               "--set", "schedule.warmup_steps=1", "--set", "train.val_every=0", "--set", "train.threads=1"],
+                              capture_output=True, text=True, cwd=ROOT, timeout=300, **kwargs)
+
+    assert fit(4).returncode == 0
+    ckpts = tmp_path / "run/checkpoints"
+    whole = (ckpts / "step-00000004/model.safetensors").read_bytes()
+    shutil.rmtree(ckpts / "step-00000004")  # as if stopped after step 2
+    before = {p.name: p.read_bytes() for p in (ckpts / "step-00000002").iterdir()}
+    assert max(map(len, before.values())) > 2_000_000 > len(before["model.safetensors"])
+    r = fit(4, preexec_fn=_limited(2_000_000))
+    assert r.returncode == 2, r.stderr[-2000:]
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"cnstrain: error: {ckpts / 'step-00000004'}: File too large"), lines
+    assert sorted(p.name for p in ckpts.iterdir()) == ["step-00000002"]  # no temporary folder left
+    assert {p.name: p.read_bytes() for p in (ckpts / "step-00000002").iterdir()} == before
+    r = fit(4)
+    assert r.returncode == 0 and "resuming" in r.stdout and "from step 2" in r.stdout, r.stdout + r.stderr
+    assert (ckpts / "step-00000004/model.safetensors").read_bytes() == whole  # as the run without the failure
+
+
+def test_a_refused_shard_is_one_line_and_leaves_no_partial_file(tmp_path):
+    out = tmp_path / "d"
+    r = _cnsdata("generate", TINY, "--out", out, "--workers", "1", "--no-progress", *SMALL, preexec_fn=_limited(20_000))
+    assert r.returncode == 2, r.stderr[-2000:]
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "File too large" in lines[0] and "shard-00000.mcap" in lines[0], lines
+    assert not list(out.rglob("*.partial")) and not list(out.rglob("*.mcap"))

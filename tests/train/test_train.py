@@ -101,13 +101,13 @@ import os, sys, torch
 import cnstrain.checkpoint as ck
 from cnstrain.recipe import load_train_recipe
 from cnstrain.train import fit
-real = torch.save
-def dying_save(obj, path, *a, **k):
+real = ck.atomic_write_bytes
+def dying_write(path, data, *a, **k):
     if "step-00000004" in str(path) and str(path).endswith("optimizer.pt"):
-        real(obj, path, *a, **k)
+        real(path, data, *a, **k)
         os._exit(9)
-    return real(obj, path, *a, **k)
-ck.torch.save = dying_save
+    return real(path, data, *a, **k)
+ck.atomic_write_bytes = dying_write
 r = load_train_recipe({str(TINY_P)!r}, {overrides(dataset, 'train.steps=6', 'train.checkpoint_every=2')!r})
 fit(r, {str(run)!r}, progress=False)
 """
