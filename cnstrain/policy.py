@@ -98,7 +98,7 @@ def card_settings(weights: Path) -> CardSettings:
         g = d.get("adaptive_gain")
         gain = None if g is None else adaptive_gain_values((g["at_zero"], g["knee"], g.get("confidence", 0.0)))
     except (ValueError, TypeError, AttributeError, KeyError):
-        raise UserError("card.json: not a policy card (bad JSON, arrive, kalman, unsure or adaptive_gain value)",
+        raise UserError("not a policy card (bad JSON, arrive, kalman, unsure or adaptive_gain value)",
                         card) from None
     if (not 0.0 <= arrive < 10.0 or (kalman is not None and not (kalman[0] > 0 and kalman[1] > 0))
             or (unsure is not None and not (0.0 < unsure[0] < 1.0 and unsure[1] >= 1 and unsure[2] >= 0))):

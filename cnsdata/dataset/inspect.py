@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ..errors import ShardError
 from ..fileio import atomic_write_text, save_figure
 from ..geometry import relative_pose, rotvec
 from ..storage import add_storage_argument, open_root, parse_storage_options
@@ -160,7 +161,8 @@ def write_report(dataset_dir: str | Path, out_dir: str | Path, data: dict, pairs
         tiles = []
         entries = {e.name: e for e in read_manifest(dataset_dir).shards}
         for shard, positions in sorted(wanted.items()):
-            for pos, s in enumerate(read_shard(shard_file(dataset_dir, entries[shard]), decode_images=False)):
+            path = shard_file(dataset_dir, entries[shard])
+            for pos, s in enumerate(read_shard(path, decode_images=False, validate_crcs=True)):  # corruption: one line
                 if pos in positions:
                     T = relative_pose(s.T_world_des, s.T_world_cur)
                     re = np.degrees(np.linalg.norm(rotvec(T[:3, :3])))
@@ -168,7 +170,10 @@ def write_report(dataset_dir: str | Path, out_dir: str | Path, data: dict, pairs
                     cap = f"{s.sample_id} {s.split}\nt err {te * 1000:.0f} mm  R err {re:.1f} deg"
                     if s.episode:
                         cap += f"\nep {s.episode.get('episode')} step {s.episode.get('step')}"
-                    tiles.append((decode_image(s.current_image), decode_image(s.desired_image), cap))
+                    try:
+                        tiles.append((decode_image(s.current_image), decode_image(s.desired_image), cap))
+                    except ValueError as e:
+                        raise ShardError(f"corrupt image in sample {s.sample_id} ({e})", path) from None
         p = out / "contact_sheet.png"
         contact_sheet(tiles, p, columns=3 if len(tiles) >= 6 else 2, labels=("current", "desired"), title=f"{data['summary']['name']}: random pairs")
         written.append(p)

@@ -1,6 +1,7 @@
 """cnsdata inspect: numbers agree with the shards, and the report files are written."""
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -33,3 +34,19 @@ def test_inspect_summary_and_report(tiny_dataset, tmp_path):
     for name in ("contact_sheet.png", "histograms.png"):
         img = cv2.imread(str(out / name))
         assert img is not None and img.shape[0] > 100 and img.std() > 5
+
+
+def test_a_corrupt_shard_is_one_line_naming_it(tiny_dataset, tmp_path):
+    """Flipped bytes in the middle of every shard (inside image data, which the first pass over
+    the records does not decode): the contact sheet's reads check the chunk CRCs."""
+    d = tmp_path / "ds"
+    shutil.copytree(tiny_dataset, d)
+    for p in (d / "shards").glob("*.mcap"):
+        data = bytearray(p.read_bytes())
+        data[len(data) // 2:len(data) // 2 + 64] = bytes(b ^ 0xFF for b in data[len(data) // 2:len(data) // 2 + 64])
+        p.write_bytes(bytes(data))
+    r = subprocess.run([sys.executable, "-m", "cnsdata", "inspect", str(d), "--out", str(tmp_path / "report")],
+                       capture_output=True, text=True)
+    err = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(err) == 1, r.stderr[-2000:]
+    assert f"{d / 'shards'}/shard-" in err[0] and ".mcap: corrupt" in err[0]
