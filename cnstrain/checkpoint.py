@@ -140,20 +140,26 @@ def save_checkpoint(run_dir: str | Path, step: int, model, optimizer, scaler, tr
 
 def load_checkpoint(path: Path, model, optimizer, scaler) -> dict:
     """Restore model, optimiser, scaler and RNG states in place; returns trainer.json."""
+    from safetensors import SafetensorError
     from safetensors.torch import load_file
 
     if not (path / MARKER).is_file():
         raise UserError("checkpoint is incomplete (no COMPLETE marker)", path)
+    name = "model.safetensors"
     try:
-        state = load_file(str(path / "model.safetensors"))
-        model.load_state_dict(state)
-        optimizer.load_state_dict(torch.load(path / "optimizer.pt", weights_only=True))
-        if scaler is not None and scaler.is_enabled() and (path / "scaler.pt").is_file():
-            scaler.load_state_dict(torch.load(path / "scaler.pt", weights_only=True))
-        set_rng_state(torch.load(path / "rng.pt", weights_only=True))
-        return json.loads((path / "trainer.json").read_text())
-    except (OSError, RuntimeError, ValueError, KeyError) as exc:
-        raise UserError(f"checkpoint does not load ({type(exc).__name__}: {str(exc).splitlines()[0]})", path) from None
+        model.load_state_dict(load_file(str(path / name)))
+        name = "optimizer.pt"
+        optimizer.load_state_dict(torch.load(path / name, weights_only=True))
+        name = "scaler.pt"
+        if scaler is not None and scaler.is_enabled() and (path / name).is_file():
+            scaler.load_state_dict(torch.load(path / name, weights_only=True))
+        name = "rng.pt"
+        set_rng_state(torch.load(path / name, weights_only=True))
+        name = "trainer.json"
+        return json.loads((path / name).read_text())
+    except (OSError, RuntimeError, ValueError, KeyError, SafetensorError) as exc:
+        first = (str(exc).strip().splitlines() or [""])[0].split(". ")[0]  # torch's reader adds paragraphs of advice
+        raise UserError(f"checkpoint does not load: {name} ({type(exc).__name__}: {first})", path) from None
 
 
 def prune(run_dir: str | Path, keep_last: int, best_step: int | None) -> None:

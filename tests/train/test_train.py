@@ -121,6 +121,17 @@ fit(r, {str(run)!r}, progress=False)
     assert not list((run / "checkpoints").glob(".tmp-*"))
 
 
+@pytest.mark.parametrize("name", ["model.safetensors", "optimizer.pt", "trainer.json"])
+def test_a_damaged_checkpoint_is_one_user_error_naming_it_and_its_file(dataset, tmp_path, name):
+    run = tmp_path / "run"
+    r = load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "train.checkpoint_every=2"))
+    fit(r, run, progress=False)
+    bad = latest_checkpoint(run) / name
+    bad.write_bytes(bad.read_bytes()[:40])  # cut short, as a copy that stopped part way
+    with pytest.raises(UserError, match=f"step-00000002: checkpoint does not load: {name} "):
+        fit(r, run, progress=False)
+
+
 def test_a_different_recipe_is_refused(dataset, tmp_path):
     run = tmp_path / "run"
     r = load_train_recipe(TINY_P, overrides(dataset, "train.steps=2", "train.checkpoint_every=2"))
