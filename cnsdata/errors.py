@@ -41,13 +41,19 @@ STORAGE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG
 forbidden folder): the user's machine to fix, not a bug, so one line rather than a traceback."""
 
 
+FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
+"""Of those, the ones that more room cures."""
+
+
 def storage_message(exc: OSError) -> str:
-    """The one line of a storage error: the file, what went wrong, what to do. Every writer of
-    the project writes through a temporary file renamed into place (cnsdata.fileio), so what was
-    written before is whole and a run of the same command again goes on or starts over."""
+    """The one line of a storage error: the file, what went wrong, what to do. The project's
+    writers write through a temporary file renamed into place (cnsdata.fileio) or keep only
+    what they finished (shards, checkpoints), so what was written before is whole and the same
+    command run again goes on (fit, generate, dagger) or starts over."""
     where = f"{exc.filename}: " if exc.filename else ""
-    return (f"{where}{exc.strerror or exc}; what was written before is kept; "
-            "free space (or fix the cause) and run the same command again")
+    what = (f"{exc.strerror or exc}; what was written before is kept; free space and run the same command again"
+            if exc.errno in FULL_ERRNOS else f"{exc.strerror or exc} (check the path and its permissions)")
+    return where + what
 
 
 def report_user_errors(prog: str) -> Callable[[F], F]:

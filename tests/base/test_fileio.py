@@ -129,6 +129,14 @@ def test_a_storage_error_is_one_line_and_exit_2_and_a_bug_stays_a_traceback(caps
     assert len(err) == 1 and err[0].startswith("cnsdata: error: /data/run/checkpoints/step-00000004: No space left")
 
     @report_user_errors("cnsdata")
+    def forbidden():
+        raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), "/data/ro/dataset.json")
+
+    assert forbidden() == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err == ["cnsdata: error: /data/ro/dataset.json: Permission denied (check the path and its permissions)"]
+
+    @report_user_errors("cnsdata")
     def bug():
         raise OSError(errno.EBADF, os.strerror(errno.EBADF))
 
