@@ -104,7 +104,20 @@ def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path 
     loop = b.recipe.loop
     if max_steps is not None:
         loop = dataclasses.replace(loop, max_steps=max_steps)
-    results = evaluate(spec, b, workers, loop=loop, episodes=list(range(n)), progress=progress)
+    if out is None:
+        results = evaluate(spec, b, workers, loop=loop, episodes=list(range(n)), progress=progress)
+    else:  # each episode kept as it ends; those an earlier run of the same key kept are read back
+        from .resume import episode_key, load_episode, run_key, save_episode
+
+        run = run_key(spec, b, loop)
+        keys = {i: episode_key(run, b.episodes[i]) for i in range(n)}
+        kept = {i: r for i in range(n) if (r := load_episode(out, keys[i], i)) is not None}
+        if kept:
+            print(f"cnstrain eval: {len(kept)} of {n} episodes kept in {out} from an earlier run; running the other {n - len(kept)}")
+        todo = [i for i in range(n) if i not in kept]
+        done = evaluate(spec, b, workers, loop=loop, episodes=todo, progress=progress,
+                        on_result=lambda r: save_episode(out, keys[r.index], r)) if todo else []
+        results = sorted([*kept.values(), *done], key=lambda r: r.index)
     options_out = {"hybrid": spec.hybrid, "focal_aware": spec.focal_aware, "kalman": spec.kalman}
     if spec.neural and spec.arrive:
         options_out["arrive"] = spec.arrive

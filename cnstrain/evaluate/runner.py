@@ -39,8 +39,9 @@ def _run_one(args: tuple[dict, LoopConfig]) -> EpisodeResult:
 
 
 def evaluate(spec: PolicySpec, bench: Benchmark, workers: int = 2, loop: LoopConfig | None = None,
-             episodes: list[int] | None = None, progress: bool = True) -> list[EpisodeResult]:
-    """Results of ``spec`` on the episodes (indices, default all) of ``bench``."""
+             episodes: list[int] | None = None, progress: bool = True, on_result=None) -> list[EpisodeResult]:
+    """Results of ``spec`` on the episodes (indices, default all) of ``bench``, in order;
+    ``on_result(result)`` is called with each as it finishes (cnstrain.evaluate.resume keeps it)."""
     from tqdm import tqdm
 
     loop = loop or bench.recipe.loop
@@ -55,6 +56,8 @@ def evaluate(spec: PolicySpec, bench: Benchmark, workers: int = 2, loop: LoopCon
             _init_worker(spec, cam.width, cam.height, bench.recipe.renderer, 1)
             for a in args:
                 results.append(_run_one(a))
+                if on_result is not None:
+                    on_result(results[-1])
                 bar.update(1)
         else:
             ctx = mp.get_context("spawn")
@@ -62,6 +65,8 @@ def evaluate(spec: PolicySpec, bench: Benchmark, workers: int = 2, loop: LoopCon
                           initargs=(spec, cam.width, cam.height, bench.recipe.renderer, 1)) as pool:
                 for r in pool.imap(_run_one, args):
                     results.append(r)
+                    if on_result is not None:
+                        on_result(r)
                     bar.update(1)
     finally:
         bar.close()
