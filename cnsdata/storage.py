@@ -434,8 +434,10 @@ class StoreRoot:
                 finally:
                     if size > PART_BYTES:
                         pool.shutdown(cancel_futures=True)
-        except BaseException:
+        except BaseException as exc:
             Path(dest).unlink(missing_ok=True)
+            if isinstance(exc, OSError) and exc.filename is None:  # a full cache: name the file it was writing
+                exc.filename = str(dest)
             raise
         got = h.hexdigest()
         if sha256 is not None and got != sha256:

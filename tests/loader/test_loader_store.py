@@ -126,6 +126,29 @@ def test_a_damaged_object_is_a_corrupt_shard_naming_its_url(s3, tiny_dataset, tm
     assert len(ids) == 24 and skipping.stats["corrupt_shards"] == 1
 
 
+def test_a_cache_that_cannot_hold_a_shard_names_the_file_it_was_writing(remote, tmp_path):
+    """A real write failure (files limited to 20 kB: EFBIG, as a full disk gives ENOSPC) while
+    a shard is fetched into the cache: an OSError naming the cache file, which the command line
+    turns into one line (cnsdata.errors.report_user_errors), and no partial file left."""
+    import errno
+    import resource
+    import signal
+
+    cache = tmp_path / "cache"
+    loader = StreamLoader(ShardStream(LoaderConfig((remote,), batch_size=4, seed=0, cache_dir=str(cache)), None))
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    old = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, hard))
+    try:
+        with pytest.raises(OSError) as failed:
+            next(iter(loader))
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+        signal.signal(signal.SIGXFSZ, old)
+    assert failed.value.errno == errno.EFBIG and failed.value.filename.startswith(str(cache))
+    assert not [p for p in cache.rglob("*") if p.is_file() and p.stat().st_size > 0]  # lock files are empty
+
+
 def test_val_scene_traits_read_from_the_store_are_the_local_ones(remote, tiny_dataset):
     """cnstrain val --bins by scene on a source in the store: each sample's scene traits, read
     from the scene specs of the shard that holds it (fetched), are those of the local copy."""
