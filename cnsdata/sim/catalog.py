@@ -322,7 +322,8 @@ def inspect_mesh(path: Path, max_faces: int = MAX_FACES) -> tuple[dict | None, s
         mesh = trimesh.load(str(path), force="mesh", process=False)
     except Exception as exc:  # trimesh raises many types on bad input
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        return None, f"unreadable: {msg[:120]}"
+        kind = path.suffix.lstrip(".").upper() or "a mesh"
+        return None, f"unreadable as {kind}, the file does not parse (trimesh: {msg[:120]})"
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.vertices) == 0 or len(mesh.faces) == 0:
         return None, "empty: no triangles"
     v = np.asarray(mesh.vertices)
