@@ -131,6 +131,9 @@ def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path 
     res = build_results(label or spec.label(), spec.policy, b, results, options_out, loop)
     if out is not None:
         write_outputs(out, res, results, b, plots=plots)
+        from .resume import episode_key, prune_episodes
+
+        prune_episodes(out, lambda i: episode_key(run, b.episodes[i]) if i < len(b.episodes) else None)
     return res
 
 

@@ -8,8 +8,9 @@ decides the episode's outcome (the policy spec with its weights' sha256 and its 
 the benchmark's recipe and the episode's own spec, the package version). Run again with the
 same key, the episodes already there are read back instead of run (an episode depends on nothing
 but those, so the results are those of one uninterrupted run, but for ``act_seconds``); a file
-of another key, or one that does not read, is run again and replaced. ``--episodes`` larger
-than before runs only the new ones; one smaller reads the first ones and leaves the rest.
+of another key, or one that does not read, is run again and replaced, and once the results are
+written the files of no episode of this run are removed. ``--episodes`` larger than before runs
+only the new ones; one smaller reads the first ones and leaves the rest.
 """
 
 from __future__ import annotations
@@ -80,3 +81,16 @@ def load_episode(out: str | Path, key: str, index: int) -> EpisodeResult | None:
     except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile):  # a damaged file: run it again
         return None
 
+
+
+def prune_episodes(out: str | Path, key_of) -> None:
+    """Remove the kept episodes of ``out`` that are not this run's: those ``key_of(index)``
+    (the run's :func:`episode_key` of an episode of its benchmark, None beyond it) does not
+    read back, so every file left belongs to the results just written (or to later episodes
+    of the same run)."""
+    d = Path(out) / EPISODES_DIR
+    for p in sorted(d.glob("ep*.npz")) if d.is_dir() else []:
+        index = int(p.stem[2:]) if p.stem[2:].isdigit() else None
+        key = None if index is None else key_of(index)
+        if key is None or load_episode(out, key, index) is None:
+            p.unlink(missing_ok=True)

@@ -70,6 +70,13 @@ def test_another_key_or_a_damaged_file_runs_the_episode_again(manifest, tmp_path
     bad.write_bytes(bad.read_bytes()[:100])
     run(manifest, out, 2, kalman=True)
     assert "1 of 2 episodes kept" in capsys.readouterr().out
+    run(manifest, out, 4)  # back to the first spec, more episodes: none kept, the other run's files gone
+    assert "kept" not in capsys.readouterr().out
+    run(manifest, out, 1, kalman=True)
+    assert "kept" not in capsys.readouterr().out
+    assert sorted(p.name for p in (out / "episodes").iterdir()) == ["ep0000.npz"]
+    run(manifest, out, 2, kalman=True)
+    assert "1 of 2 episodes kept" in capsys.readouterr().out
     run(manifest, tmp_path / "fresh", 2, kalman=True)
     assert _records(out) == _records(tmp_path / "fresh")
 
