@@ -19,19 +19,17 @@ from cnstrain.evaluate.bench import BenchCamera, BenchRecipe, build_benchmark, l
 from cnstrain.evaluate.policies import card_spec
 from cnstrain.evaluate.resume import episode_path, run_key
 
-ROOT = Path(__file__).resolve().parents[2]
-TIMING = {"act_seconds"}
+from test_eval_cli import ROOT, _records as records_but_timing  # noqa: E402
 
 
 @pytest.fixture(scope="module")
-def manifest(tmp_path_factory):
+def manifest(tmp_path_factory):  # four episodes: room to stop part way
     bench = build_benchmark(BenchRecipe(name="t-resume", seed=3, episodes=4, camera=BenchCamera(64, 64)))
     return write_manifest(bench, tmp_path_factory.mktemp("m") / "t-resume.json")
 
 
 def _records(out):
-    res = json.loads((Path(out) / "results.json").read_text())
-    return [{k: v for k, v in r.items() if k not in TIMING} for r in res["episodes"]]
+    return records_but_timing(json.loads((Path(out) / "results.json").read_text()))
 
 
 def _arrays(out):
