@@ -97,23 +97,28 @@ def test_the_key_follows_the_policys_card_and_weights(tmp_path):
     assert key() not in (k0, k1)
 
 
-def test_an_interrupted_eval_keeps_its_finished_episodes(manifest, tmp_path):
+@pytest.fixture(scope="module")
+def long_manifest(tmp_path_factory):
+    """Twelve episodes: once the first is kept, eleven are left to interrupt."""
+    bench = build_benchmark(BenchRecipe(name="t-resume-12", seed=5, episodes=12, camera=BenchCamera(64, 64)))
+    return write_manifest(bench, tmp_path_factory.mktemp("m") / "t-resume-12.json")
+
+
+def test_an_interrupted_eval_keeps_its_finished_episodes(long_manifest, tmp_path):
     out = tmp_path / "e"
-    cmd = [sys.executable, "-m", "cnstrain", "eval", "--policy", "pbvs-oracle", "--bench", str(manifest), "--out", str(out),
-           "--workers", "1", "--max-steps", "40", "--no-progress", "--no-plots"]
+    cmd = [sys.executable, "-m", "cnstrain", "eval", "--policy", "pbvs-oracle", "--bench", str(long_manifest),
+           "--out", str(out), "--workers", "1", "--max-steps", "40", "--no-progress", "--no-plots"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     end = time.monotonic() + 120
     while not episode_path(out, 0).is_file() and time.monotonic() < end and proc.poll() is None:
-        time.sleep(0.05)
+        time.sleep(0.02)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
-    if proc.returncode == 0:  # it finished before the signal: nothing to resume
-        pytest.skip("the eval ended before it could be interrupted")
-    assert proc.returncode == 130 and "interrupted" in err
+    assert proc.returncode == 130 and "interrupted" in err, err[-2000:]
     kept = sorted(p.name for p in (out / "episodes").glob("*.npz"))
-    assert kept and not (out / "results.json").exists()
+    assert 1 <= len(kept) < 12 and not (out / "results.json").exists()
     r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0 and f"{len(kept)} of 4 episodes kept" in r.stdout, r.stdout + r.stderr
+    assert r.returncode == 0 and f"{len(kept)} of 12 episodes kept" in r.stdout, r.stdout + r.stderr
     whole = tmp_path / "whole"
-    run(manifest, whole, 4)
+    run(long_manifest, whole, 12)
     assert _records(out) == _records(whole)
