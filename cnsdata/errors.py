@@ -49,7 +49,7 @@ def storage_message(exc: OSError) -> str:
     """The one line of a storage error: the file, what went wrong, what to do. The project's
     writers write through a temporary file renamed into place (cnsdata.fileio) or keep only
     what they finished (shards, checkpoints), so what was written before is whole and the same
-    command run again goes on (fit, generate, dagger) or starts over."""
+    command run again goes on (fit, generate, dagger, eval) or starts over."""
     where = f"{exc.filename}: " if exc.filename else ""
     what = (f"{exc.strerror or exc}; what was written before is kept; free space and run the same command again"
             if exc.errno in FULL_ERRNOS else f"{exc.strerror or exc} (check the path and its permissions)")

@@ -78,11 +78,18 @@ def atomic_output(path: str | Path, durable: bool = True, suffix: str = ".tmp") 
         os.replace(tmp, path)
     except BaseException as exc:
         tmp.unlink(missing_ok=True)
-        if isinstance(exc, OSError) and exc.filename is None:  # a failed write names no file: this one
-            exc.filename = str(path)
+        name_failed_write(exc, path)
         raise
     if durable:
         fsync_dir(path.parent)
+
+
+def name_failed_write(exc: BaseException, path: str | Path) -> None:
+    """An OSError of a write or flush on an open file (a full disk) names no file: give it
+    ``path``, the file the user knows, so that its one line at the command line
+    (cnsdata.errors.report_user_errors) says where. Anything else is left as it is."""
+    if isinstance(exc, OSError) and exc.filename is None:
+        exc.filename = str(path)
 
 
 def fsync_file(path: str | Path) -> None:

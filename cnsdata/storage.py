@@ -48,7 +48,7 @@ from pathlib import Path
 from typing import BinaryIO, Callable, Iterable, Union
 
 from .errors import ShardError, UserError
-from .fileio import atomic_write_bytes
+from .fileio import atomic_write_bytes, name_failed_write
 
 STORE_EXTRA = "pip install 'cnsv2-pipeline[store]'"
 """What a URL needs installed (fsspec and s3fs)."""
@@ -436,8 +436,7 @@ class StoreRoot:
                         pool.shutdown(cancel_futures=True)
         except BaseException as exc:
             Path(dest).unlink(missing_ok=True)
-            if isinstance(exc, OSError) and exc.filename is None:  # a full cache: name the file it was writing
-                exc.filename = str(dest)
+            name_failed_write(exc, dest)  # a full cache: the file it was writing
             raise
         got = h.hexdigest()
         if sha256 is not None and got != sha256:

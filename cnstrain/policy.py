@@ -102,7 +102,7 @@ def card_settings(weights: Path) -> CardSettings:
                         card) from None
     if (not 0.0 <= arrive < 10.0 or (kalman is not None and not (kalman[0] > 0 and kalman[1] > 0))
             or (unsure is not None and not (0.0 < unsure[0] < 1.0 and unsure[1] >= 1 and unsure[2] >= 0))):
-        raise UserError("card.json: arrive must be in [0, 10), kalman's q and r positive, unsure's confidence in "
+        raise UserError("arrive must be in [0, 10), kalman's q and r positive, unsure's confidence in "
                         "(0, 1), its steps at least 1 and its after at least 0", card)
     return CardSettings(arrive, kalman, unsure, gain)
 

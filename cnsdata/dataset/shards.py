@@ -46,7 +46,7 @@ from scipy.spatial.transform import Rotation
 
 from .. import __version__
 from ..errors import ShardError
-from ..fileio import file_sha256, fsync_dir, stream_sha256
+from ..fileio import file_sha256, fsync_dir, name_failed_write, stream_sha256
 from ..geometry import Intrinsics, quat_from_matrix
 from ..png import encode_png, sub_png_rows, unfilter_sub
 
@@ -352,17 +352,17 @@ class ShardWriter:
                 self.close()
             except BaseException as failed:  # nothing named NAME, nothing partial left
                 self.abort()
-                self._name(failed)
+                name_failed_write(failed, self._name)
                 raise
         else:
             self.abort()
-            self._name(exc)
+            name_failed_write(exc, self._name)  # the mcap writer's flush names no file
         return False
 
-    def _name(self, exc: BaseException) -> None:
-        """A failed write names no file (the mcap writer's flush): name the shard it was for."""
-        if isinstance(exc, OSError) and exc.filename is None:
-            exc.filename = str(self.path) if self.path is not None else self._store[1]
+    @property
+    def _name(self) -> str:
+        """The shard this writer is for: its path, or its name in the store."""
+        return str(self.path) if self.path is not None else self._store[1]
 
 
 # ----------------------------------------------------------------------------------- reading

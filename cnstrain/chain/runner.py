@@ -37,7 +37,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cnsdata.errors import UserError
-from cnsdata.fileio import atomic_write_text, file_sha256
+from cnsdata.fileio import atomic_write_text, file_sha256, name_failed_write
 
 from .provenance import output_digest
 from .recipe import load_chain_recipe
@@ -211,7 +211,7 @@ class Chain:
             try:
                 f.write(f"== {datetime.datetime.now().isoformat(timespec='seconds')}: {record.command}\n".encode())
             except OSError as exc:  # a full disk: name the log, as the step's own writes name theirs
-                exc.filename = exc.filename or str(log)
+                name_failed_write(exc, log)
                 raise
             proc = subprocess.Popen([sys.executable, "-m", *step.argv], stdout=f, stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL, env=env)

@@ -107,16 +107,15 @@ def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path 
     if out is None:
         results = evaluate(spec, b, workers, loop=loop, episodes=list(range(n)), progress=progress)
     else:  # each episode kept as it ends; those an earlier run of the same key kept are read back
-        from .resume import episode_key, load_episode, run_key, save_episode
+        from .resume import KeptEpisodes
 
-        run = run_key(spec, b, loop)
-        keys = {i: episode_key(run, b.episodes[i]) for i in range(n)}
-        kept = {i: r for i in range(n) if (r := load_episode(out, keys[i], i)) is not None}
+        episodes_kept = KeptEpisodes(out, spec, b, loop)
+        kept = episodes_kept.load(n)
         if kept:
             print(f"cnstrain eval: {len(kept)} of {n} episodes kept in {out} from an earlier run; running the other {n - len(kept)}")
         todo = [i for i in range(n) if i not in kept]
         done = evaluate(spec, b, workers, loop=loop, episodes=todo, progress=progress,
-                        on_result=lambda r: save_episode(out, keys[r.index], r)) if todo else []
+                        on_result=episodes_kept.save) if todo else []
         results = sorted([*kept.values(), *done], key=lambda r: r.index)
     options_out = {"hybrid": spec.hybrid, "focal_aware": spec.focal_aware, "kalman": spec.kalman}
     if spec.neural and spec.arrive:
@@ -131,9 +130,7 @@ def evaluate_policy(policy: str, bench: str | Path | Benchmark, out: str | Path 
     res = build_results(label or spec.label(), spec.policy, b, results, options_out, loop)
     if out is not None:
         write_outputs(out, res, results, b, plots=plots)
-        from .resume import episode_key, prune_episodes
-
-        prune_episodes(out, lambda i: episode_key(run, b.episodes[i]) if i < len(b.episodes) else None)
+        episodes_kept.prune()
     return res
 
 

@@ -58,39 +58,48 @@ def episode_path(out: str | Path, index: int) -> Path:
     return Path(out) / EPISODES_DIR / f"ep{index:04d}.npz"
 
 
-def save_episode(out: str | Path, key: str, result: EpisodeResult) -> Path:
-    """``result`` to its file in ``out``, atomically, tagged with ``key`` (:func:`episode_key`)."""
-    scalars = {f.name: getattr(result, f.name) for f in dataclasses.fields(result) if f.name not in ARRAYS}
-    meta = json.dumps({"key": key, "result": scalars}, sort_keys=True, default=lambda v: v.item())  # numpy scalars
-    return save_npz(episode_path(out, result.index), meta=np.array(meta),
-                    **{name: np.asarray(getattr(result, name)) for name in ARRAYS})
+class KeptEpisodes:
+    """The episodes of ``out`` kept for the run of ``spec`` on ``bench`` with ``loop``:
+    :meth:`load` reads back those of its key, :meth:`save` keeps one as it ends, :meth:`prune`
+    removes the files that are not its own once its results are written."""
 
+    def __init__(self, out: str | Path, spec, bench, loop):
+        self.out = Path(out)
+        run = run_key(spec, bench, loop)
+        self.keys = [episode_key(run, e) for e in bench.episodes]
 
-def load_episode(out: str | Path, key: str, index: int) -> EpisodeResult | None:
-    """The episode ``index`` kept in ``out`` under ``key``; None where there is none, it was run
-    under another key, or its file does not read (it is then run again)."""
-    path = episode_path(out, index)
-    if not path.is_file():
-        return None
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            meta = json.loads(str(f["meta"]))
-            if meta.get("key") != key or meta["result"].get("index") != index:
-                return None
-            return EpisodeResult(**meta["result"], **{name: f[name] for name in ARRAYS})
-    except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile):  # a damaged file: run it again
-        return None
+    def load(self, n: int) -> dict[int, EpisodeResult]:
+        """The first ``n`` episodes' results kept under this run's key, by index."""
+        return {i: r for i in range(n) if (r := self._read(i, arrays=True)) is not None}
 
+    def save(self, result: EpisodeResult) -> Path:
+        """``result`` to its file, atomically, tagged with its key."""
+        scalars = {f.name: getattr(result, f.name) for f in dataclasses.fields(result) if f.name not in ARRAYS}
+        meta = json.dumps({"key": self.keys[result.index], "result": scalars}, sort_keys=True,
+                          default=lambda v: v.item())  # numpy scalars
+        return save_npz(episode_path(self.out, result.index), meta=np.array(meta),
+                        **{name: np.asarray(getattr(result, name)) for name in ARRAYS})
 
+    def prune(self) -> None:
+        """Remove the files of ``out/episodes`` that hold no episode of this run (another key, or
+        an index past its benchmark, or a file that does not read)."""
+        d = self.out / EPISODES_DIR
+        for p in sorted(d.glob("ep*.npz")) if d.is_dir() else []:
+            index = int(p.stem[2:]) if p.stem[2:].isdigit() else None
+            if index is None or self._read(index, arrays=False) is None:
+                p.unlink(missing_ok=True)
 
-def prune_episodes(out: str | Path, key_of) -> None:
-    """Remove the kept episodes of ``out`` that are not this run's: those ``key_of(index)``
-    (the run's :func:`episode_key` of an episode of its benchmark, None beyond it) does not
-    read back, so every file left belongs to the results just written (or to later episodes
-    of the same run)."""
-    d = Path(out) / EPISODES_DIR
-    for p in sorted(d.glob("ep*.npz")) if d.is_dir() else []:
-        index = int(p.stem[2:]) if p.stem[2:].isdigit() else None
-        key = None if index is None else key_of(index)
-        if key is None or load_episode(out, key, index) is None:
-            p.unlink(missing_ok=True)
+    def _read(self, index: int, arrays: bool):
+        """The kept episode ``index`` if its file reads and carries this run's key (its result,
+        or True where ``arrays`` is False: its record alone is read), else None."""
+        path = episode_path(self.out, index)
+        if index >= len(self.keys) or not path.is_file():
+            return None
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                meta = json.loads(str(f["meta"]))
+                if meta.get("key") != self.keys[index] or meta["result"].get("index") != index:
+                    return None
+                return EpisodeResult(**meta["result"], **{name: f[name] for name in ARRAYS}) if arrays else True
+        except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile):  # damaged: run it again
+            return None

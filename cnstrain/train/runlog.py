@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from cnsdata.fileio import atomic_write_text, save_figure
+from cnsdata.fileio import atomic_write_text, name_failed_write, save_figure
 
 
 class RunLog:
@@ -39,7 +39,7 @@ class RunLog:
             with open(self.path, "a") as f:
                 f.write(json.dumps(row, sort_keys=True) + "\n")
         except OSError as exc:  # a full disk: a row cut short is left out on resume (_complete_lines)
-            exc.filename = exc.filename or str(self.path)
+            name_failed_write(exc, self.path)
             raise
         if self.tb is not None:
             for k, v in row.items():
